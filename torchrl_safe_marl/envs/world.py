@@ -1,0 +1,167 @@
+"""Batched multi-agent particle physics in numpy.
+
+``World`` holds the state of ``num_envs`` independent particle worlds in one set of
+arrays and advances all of them with array operations. The semantics are those of
+mpe2's ``mpe2/_mpe_utils/core.py`` (itself OpenAI's multi-agent particle env):
+
+* forces: the agents' control forces plus a soft contact force between every pair of
+  colliding entities, ``f = contact_force * Δp/‖Δp‖ * k * softplus(-(‖Δp‖ - r_a - r_b)/k)``
+  with ``k = contact_margin`` (``World.get_collision_force``);
+* integration (``World.integrate_state``), in mpe2's order: position first, with the old
+  velocity, then damping, then the force, then the speed limit::
+
+      p ← p + v·dt ;  v ← v·(1 − damping) ;  v ← v + (f/m)·dt ;  v ← v·min(1, v_max/‖v‖)
+
+Entities ``0 .. n_agents-1`` are the agents (movable); the others are landmarks and
+obstacles (static unless marked movable).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_MIN_DISTANCE = 1e-9  # guards Δp/‖Δp‖ for coincident entities (mpe2 would return NaN)
+
+
+@dataclass
+class EntitySpec:
+    """Static properties of the entities of a world, one entry per entity.
+
+    Args:
+        size: radius of each entity, ``[E]``.
+        movable: whether the entity is integrated, ``[E]``.
+        collide: whether the entity takes part in contact forces, ``[E]``.
+        mass: ``[E]``.
+        max_speed: speed limit, ``inf`` for none, ``[E]``.
+    """
+
+    size: np.ndarray
+    movable: np.ndarray
+    collide: np.ndarray
+    mass: np.ndarray
+    max_speed: np.ndarray
+
+    @classmethod
+    def build(
+        cls,
+        sizes: list[float] | np.ndarray,
+        movable: list[bool] | np.ndarray,
+        collide: list[bool] | np.ndarray,
+        mass: list[float] | np.ndarray | None = None,
+        max_speed: list[float | None] | np.ndarray | None = None,
+    ) -> EntitySpec:
+        n_entities = len(sizes)
+        mass = np.ones(n_entities) if mass is None else np.asarray(mass, dtype=np.float64)
+        if max_speed is None:
+            speed = np.full(n_entities, np.inf)
+        else:
+            speed = np.array([np.inf if s is None else s for s in max_speed], dtype=np.float64)
+        return cls(
+            size=np.asarray(sizes, dtype=np.float64),
+            movable=np.asarray(movable, dtype=bool),
+            collide=np.asarray(collide, dtype=bool),
+            mass=mass,
+            max_speed=speed,
+        )
+
+
+@dataclass
+class World:
+    """State and physics of ``num_envs`` particle worlds.
+
+    Args:
+        num_envs: number of independent worlds ``B``.
+        n_agents: number of agents ``N`` (the first ``N`` entities).
+        entities: static entity properties (``E`` entities).
+        dim_p: position dimension ``D`` (2 or 3).
+        dt: integration step (mpe2: 0.1).
+        damping: velocity damping per step (mpe2: 0.25).
+        contact_force: contact stiffness (mpe2: 1e2).
+        contact_margin: softness of the contact (mpe2: 1e-3).
+
+    Examples:
+        >>> import numpy as np
+        >>> spec = EntitySpec.build([0.15, 0.15], [True, True], [True, True])
+        >>> world = World(num_envs=4, n_agents=2, entities=spec)
+        >>> world.step(np.ones((4, 2, 2)))
+        >>> world.pos.shape
+        (4, 2, 2)
+    """
+
+    num_envs: int
+    n_agents: int
+    entities: EntitySpec
+    dim_p: int = 2
+    dt: float = 0.1
+    damping: float = 0.25
+    contact_force: float = 1e2
+    contact_margin: float = 1e-3
+    pos: np.ndarray = field(init=False)  # [B, E, D]
+    vel: np.ndarray = field(init=False)  # [B, E, D]
+
+    def __post_init__(self) -> None:
+        n_entities = len(self.entities.size)
+        if self.n_agents > n_entities:
+            raise ValueError(f"n_agents={self.n_agents} exceeds the {n_entities} entities")
+        self.pos = np.zeros((self.num_envs, n_entities, self.dim_p))
+        self.vel = np.zeros((self.num_envs, n_entities, self.dim_p))
+        # Pairs that exert contact forces on each other, [E, E] (no self-contact).
+        collide = self.entities.collide
+        self._contact_pairs = collide[:, None] & collide[None, :] & ~np.eye(n_entities, dtype=bool)
+        self._pair_radius = self.entities.size[:, None] + self.entities.size[None, :]  # [E, E]
+        self._movable_idx = np.flatnonzero(self.entities.movable)
+
+    @property
+    def n_entities(self) -> int:
+        return self.pos.shape[1]
+
+    @property
+    def agent_pos(self) -> np.ndarray:
+        """Agent positions, ``[B, N, D]`` (a view)."""
+        return self.pos[:, : self.n_agents]
+
+    @property
+    def agent_vel(self) -> np.ndarray:
+        """Agent velocities, ``[B, N, D]`` (a view)."""
+        return self.vel[:, : self.n_agents]
+
+    def contact_forces(self) -> np.ndarray:
+        """Soft contact force on every movable entity from all others, ``[B, M, D]``.
+
+        Follows ``World.get_collision_force`` in mpe2: the force on ``a`` from ``b`` is
+        ``contact_force · (p_a − p_b)/‖p_a − p_b‖ · k·log(1 + exp(−(‖p_a − p_b‖ − r_a − r_b)/k))``.
+        """
+        movable = self._movable_idx
+        pairs = self._contact_pairs[movable]  # [M, E]
+        if not pairs.any():
+            return np.zeros((self.num_envs, len(movable), self.dim_p))
+        delta = self.pos[:, movable, None, :] - self.pos[:, None, :, :]  # [B, M, E, D]
+        dist = np.sqrt(np.einsum("bmed,bmed->bme", delta, delta))  # [B, M, E]
+        k = self.contact_margin
+        penetration = np.logaddexp(0.0, -(dist - self._pair_radius[movable]) / k) * k
+        magnitude = np.where(pairs, self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE), 0.0)
+        return np.einsum("bme,bmed->bmd", magnitude, delta)
+
+    def step(self, agent_force: np.ndarray) -> None:
+        """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``."""
+        force = np.zeros_like(self.pos)  # [B, E, D]
+        force[:, : self.n_agents] = agent_force
+        force[:, self._movable_idx] += self.contact_forces()
+        movable = self._movable_idx
+        # mpe2 core.World.integrate_state: position with the old velocity, then velocity.
+        self.pos[:, movable] += self.vel[:, movable] * self.dt
+        vel = self.vel[:, movable] * (1.0 - self.damping)
+        vel += force[:, movable] / self.entities.mass[movable, None] * self.dt
+        max_speed = self.entities.max_speed[movable]  # [M]
+        if np.isfinite(max_speed).any():
+            speed = np.linalg.norm(vel, axis=-1)  # [B, M]
+            scale = np.where(speed > max_speed, max_speed / np.maximum(speed, _MIN_DISTANCE), 1.0)
+            vel *= scale[..., None]
+        self.vel[:, movable] = vel
+
+    def distances(self, rows: slice | np.ndarray, cols: slice | np.ndarray) -> np.ndarray:
+        """Euclidean distances between entity sets, ``[B, |rows|, |cols|]``."""
+        delta = self.pos[:, rows, None, :] - self.pos[:, None, cols, :]
+        return np.sqrt(np.einsum("bijd,bijd->bij", delta, delta))
