@@ -18,6 +18,7 @@ obstacles (static unless marked movable).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,6 +113,22 @@ class World:
         self._contact_pairs = collide[:, None] & collide[None, :] & ~np.eye(n_entities, dtype=bool)
         self._pair_radius = self.entities.size[:, None] + self.entities.size[None, :]  # [E, E]
         self._movable_idx = np.flatnonzero(self.entities.movable)
+        self._memo: dict[str, np.ndarray] = {}
+
+    def memo(self, key: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        """Value of ``compute()`` for the current state, computed once per state.
+
+        Observation, reward, constraints and metrics of a step share quantities such
+        as pairwise distances; this computes each once. Any change of state must go
+        through :meth:`step` or be followed by :meth:`state_changed`.
+        """
+        if key not in self._memo:
+            self._memo[key] = compute()
+        return self._memo[key]
+
+    def state_changed(self) -> None:
+        """Forget the values memoised for the previous state."""
+        self._memo.clear()
 
     @property
     def n_entities(self) -> int:
@@ -141,11 +158,14 @@ class World:
         dist = np.sqrt(np.einsum("bmed,bmed->bme", delta, delta))  # [B, M, E]
         k = self.contact_margin
         penetration = np.logaddexp(0.0, -(dist - self._pair_radius[movable]) / k) * k
-        magnitude = np.where(pairs, self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE), 0.0)
+        magnitude = np.where(
+            pairs, self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE), 0.0
+        )
         return np.einsum("bme,bmed->bmd", magnitude, delta)
 
     def step(self, agent_force: np.ndarray) -> None:
         """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``."""
+        self.state_changed()
         force = np.zeros_like(self.pos)  # [B, E, D]
         force[:, : self.n_agents] = agent_force
         force[:, self._movable_idx] += self.contact_forces()

@@ -1,0 +1,122 @@
+"""The interface every scenario implements.
+
+A scenario describes one task over a batched :class:`~torchrl_safe_marl.envs.world.World`:
+which entities exist, how episodes start, what each agent observes, its reward, its
+safety constraints and the per-step metrics. All methods work on the whole batch of
+``B`` worlds at once and return arrays whose leading dims are ``[B, N]``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from torchrl_safe_marl.envs.world import World
+
+
+@dataclass
+class Constraints:
+    """Per-agent safety constraints ``c_k(s) ≤ 0`` (safe iff every value is ≤ 0).
+
+    Args:
+        value: constraint values ``[B, N, K]``.
+        jacobian: first-order sensitivity ``∂c_k(s')/∂a_i`` of the next value to the
+            agent's own action, ``[B, N, K, A]``; ``None`` where the scenario has no
+            analytic model (a learned model is then needed).
+        partner: index of the other agent a constraint couples to (pairwise distance),
+            ``-1`` for obstacles and boundaries, ``[B, N, K]``. The partner's
+            sensitivity is the negated jacobian row (pair distances are antisymmetric).
+    """
+
+    value: np.ndarray
+    jacobian: np.ndarray | None
+    partner: np.ndarray
+
+
+class Scenario(ABC):
+    """Base class of the particle-world tasks.
+
+    Subclasses set :attr:`name`, build the world in :meth:`make_world`, and
+    implement :meth:`reset_world`, :meth:`observation`, :meth:`reward`,
+    :meth:`constraints` and :meth:`info`.
+
+    Args:
+        n_agents: number of controlled agents ``N``.
+
+    The action of every agent is a vector in ``[-1, 1]^A``; by default ``A = D`` and
+    the control force is ``accel · a`` (mpe2's sensitivity 5).
+    """
+
+    name: ClassVar[str]
+    dim_p: ClassVar[int] = 2
+    accel: float = 5.0
+
+    def __init__(self, n_agents: int = 3) -> None:
+        if int(n_agents) < 1:
+            raise ValueError(f"n_agents must be at least 1, got {n_agents}")
+        self.n_agents = int(n_agents)
+
+    # ---- structure ---------------------------------------------------------------
+    @property
+    def action_dim(self) -> int:
+        """Size ``A`` of each agent's action."""
+        return self.dim_p
+
+    def groups(self) -> dict[str, slice]:
+        """Agent groups (name → slice of agent indices), in agent order."""
+        return {"agents": slice(0, self.n_agents)}
+
+    @abstractmethod
+    def make_world(self, num_envs: int) -> World:
+        """Create the batched world (entity properties; state is set by reset)."""
+
+    @abstractmethod
+    def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
+        """Draw a new initial state for the worlds ``env_ids`` only."""
+
+    # ---- dynamics ------------------------------------------------------------------
+    def action_force(self, world: World, action: np.ndarray) -> np.ndarray:
+        """Control force ``[B, N, D]`` for actions ``[B, N, A]`` in ``[-1, 1]``."""
+        return self.accel * action
+
+    def force_jacobian(self, world: World) -> np.ndarray | None:
+        """``∂force/∂action`` ``[B, N, D, A]``, or ``None`` if the force is not linear."""
+        eye = np.eye(self.dim_p, self.action_dim)
+        return np.broadcast_to(self.accel * eye, (world.num_envs, self.n_agents, *eye.shape))
+
+    def after_step(self, world: World) -> None:  # noqa: B027 - optional hook
+        """Hook run after each physics step, before observation and reward."""
+
+    # ---- per-step outputs ------------------------------------------------------------
+    @abstractmethod
+    def observation(self, world: World) -> np.ndarray:
+        """Local observation of each agent, ``[B, N, O]``."""
+
+    @abstractmethod
+    def reward(self, world: World) -> np.ndarray:
+        """Reward of each agent for the last step, ``[B, N]``."""
+
+    @abstractmethod
+    def constraints(self, world: World) -> Constraints:
+        """Safety constraint values (and their analytic sensitivity where known)."""
+
+    @abstractmethod
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        """Per-step metrics, each ``[B, N]`` (e.g. collisions, distance, success)."""
+
+    def terminated(self, world: World) -> np.ndarray:
+        """Whether each episode has ended by the task's own rule, ``[B]`` bool."""
+        return np.zeros(world.num_envs, dtype=bool)
+
+    # ---- rendering -------------------------------------------------------------------
+    def entity_colors(self, world: World) -> np.ndarray:
+        """RGB colour in ``[0, 1]`` of each entity, ``[E, 3]`` (for rendering)."""
+        colors = np.tile(np.array([0.25, 0.25, 0.25]), (world.n_entities, 1))
+        colors[: self.n_agents] = (0.35, 0.35, 0.85)
+        return colors
+
+    def extra_repr(self) -> str:
+        return f"n_agents={self.n_agents}"

@@ -1,0 +1,171 @@
+"""Cooperative navigation: mpe2's ``simple_spread_v4`` on the batched world.
+
+``N`` agents (radius 0.15) must cover ``N`` landmarks while avoiding each other
+(mpe2 ``mpe2/simple_spread/simple_spread.py``). Observation of agent ``i``, as in mpe2::
+
+    [v_i (D), p_i (D), p_l − p_i for every landmark (L·D),
+     p_j − p_i for every other agent j in agent order ((N−1)·D),
+     communication of the other agents ((N−1)·2, zeros: the agents are silent)]
+
+Reward (mpe2 ``SimpleEnv._execute_world_step`` with ``local_ratio``)::
+
+    r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖) + local_ratio · (−#{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
+
+Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other agents.
+Info: ``collisions`` (other agents overlapped), ``distance`` (Σ over landmarks of the
+nearest agent's distance, the same for every agent), ``success`` (every landmark
+within 0.1 of an agent, mpe2's capture radius).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
+from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.world import EntitySpec, World
+
+CAPTURE_RADIUS = 0.1  # mpe2 simple_spread Scenario.CAPTURE_RADIUS
+
+
+class Navigation(Scenario):
+    """Cooperative navigation (simple spread).
+
+    Args:
+        n_agents: number of agents ``N`` (and of landmarks unless given).
+        n_landmarks: number of landmarks, default ``N``.
+        local_ratio: weight of the local collision penalty against the global
+            coverage reward (mpe2 default 0.5).
+        agent_size: agent radius (mpe2: 0.15).
+        n_agent_neighbors: other agents each agent has a collision constraint for,
+            default ``min(2, N − 1)``.
+        constraint_margin: clearance added to the sum of radii in the constraints.
+        include_comm: keep mpe2's zero communication slots in the observation so
+            that it matches mpe2's layout exactly.
+        terminate_on_success: end the episode when every landmark is covered.
+
+    Examples:
+        >>> from torchrl_safe_marl.envs.scenarios import make_scenario
+        >>> scenario = make_scenario("navigation", n_agents=3)
+        >>> world = scenario.make_world(num_envs=2)
+        >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> scenario.observation(world).shape
+        (2, 3, 18)
+    """
+
+    name = "navigation"
+
+    def __init__(
+        self,
+        n_agents: int = 3,
+        n_landmarks: int | None = None,
+        local_ratio: float = 0.5,
+        agent_size: float = 0.15,
+        n_agent_neighbors: int | None = None,
+        constraint_margin: float = 0.0,
+        include_comm: bool = True,
+        terminate_on_success: bool = False,
+    ) -> None:
+        super().__init__(n_agents)
+        if not 0.0 <= local_ratio <= 1.0:
+            raise ValueError(f"local_ratio must be in [0, 1], got {local_ratio}")
+        self.n_landmarks = self.n_agents if n_landmarks is None else int(n_landmarks)
+        self.local_ratio = float(local_ratio)
+        self.agent_size = float(agent_size)
+        self.n_agent_neighbors = (
+            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
+        )
+        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
+            raise ValueError(
+                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
+            )
+        self.constraint_margin = float(constraint_margin)
+        self.include_comm = include_comm
+        self.terminate_on_success = terminate_on_success
+        # Other agents of each agent in agent order, [N, N-1] (mpe2's observation order).
+        self._others = np.array(
+            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
+            dtype=int,
+        ).reshape(self.n_agents, self.n_agents - 1)
+
+    @property
+    def landmark_slice(self) -> slice:
+        return slice(self.n_agents, self.n_agents + self.n_landmarks)
+
+    def make_world(self, num_envs: int) -> World:
+        n_entities = self.n_agents + self.n_landmarks
+        is_agent = np.arange(n_entities) < self.n_agents
+        sizes = np.where(is_agent, self.agent_size, 0.05)  # mpe2 Entity.size default 0.05
+        spec = EntitySpec.build(sizes, movable=is_agent, collide=is_agent)
+        return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
+
+    def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
+        shape = (len(env_ids), world.n_entities, world.dim_p)
+        world.pos[env_ids] = rng.uniform(-1.0, 1.0, shape)
+        world.vel[env_ids] = 0.0
+
+    def landmark_distances(self, world: World) -> np.ndarray:
+        """Distance of every agent to every landmark, ``[B, N, L]``."""
+        return world.memo(
+            "landmark_distances",
+            lambda: world.distances(slice(0, self.n_agents), self.landmark_slice),
+        )
+
+    def coverage_distance(self, world: World) -> np.ndarray:
+        """Σ over landmarks of the nearest agent's distance, ``[B]``."""
+        return world.memo(
+            "coverage_distance", lambda: self.landmark_distances(world).min(axis=1).sum(axis=-1)
+        )
+
+    def agent_collisions(self, world: World) -> np.ndarray:
+        """Number of other agents each agent overlaps, ``[B, N]``."""
+        agents = slice(0, self.n_agents)
+        return world.memo(
+            "agent_collisions", lambda: pair_collisions(world, agents, agents).sum(axis=-1)
+        )
+
+    def observation(self, world: World) -> np.ndarray:
+        pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
+        num_envs = world.num_envs
+        landmarks = world.pos[:, self.landmark_slice]  # [B, L, D]
+        landmark_rel = landmarks[:, None, :, :] - pos[:, :, None, :]  # [B, N, L, D]
+        other_rel = pos[:, self._others, :] - pos[:, :, None, :]  # [B, N, N-1, D]
+        parts = [
+            vel,
+            pos,
+            landmark_rel.reshape(num_envs, self.n_agents, -1),
+            other_rel.reshape(num_envs, self.n_agents, -1),
+        ]
+        if self.include_comm:
+            parts.append(np.zeros((num_envs, self.n_agents, 2 * (self.n_agents - 1))))
+        return np.concatenate(parts, axis=-1)
+
+    def reward(self, world: World) -> np.ndarray:
+        global_reward = -self.coverage_distance(world)  # [B]
+        local_reward = -self.agent_collisions(world).astype(np.float64)  # [B, N]
+        return (1.0 - self.local_ratio) * global_reward[:, None] + self.local_ratio * local_reward
+
+    def constraints(self, world: World) -> Constraints:
+        return collision_constraints(
+            world,
+            self.force_jacobian(world),
+            n_agent_neighbors=self.n_agent_neighbors,
+            margin=self.constraint_margin,
+        )
+
+    def covered(self, world: World) -> np.ndarray:
+        """Whether every landmark has an agent within the capture radius, ``[B]``."""
+        return (self.landmark_distances(world).min(axis=1) < CAPTURE_RADIUS).all(axis=-1)
+
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        shape = (world.num_envs, self.n_agents)
+        return {
+            "collisions": self.agent_collisions(world).astype(np.float64),
+            "distance": np.broadcast_to(self.coverage_distance(world)[:, None], shape),
+            "success": np.broadcast_to(self.covered(world)[:, None], shape).astype(np.float64),
+        }
+
+    def terminated(self, world: World) -> np.ndarray:
+        if self.terminate_on_success:
+            return self.covered(world)
+        return super().terminated(world)

@@ -1,0 +1,148 @@
+"""Episode bookkeeping over a batched world: reset, step, seeding, time limits.
+
+:class:`ParticleSimulator` is the numpy core shared by the TorchRL env
+(:class:`~torchrl_safe_marl.envs.torchrl.ParticleEnv`, ``B`` worlds) and the
+PettingZoo adapter (one world). It validates actions, advances the physics, and
+collects what the scenario reports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios import Constraints, Scenario, make_scenario
+
+ACTION_FORMATS = ("force", "mpe")
+
+
+@dataclass
+class Observation:
+    """What the agents and the safety layer see, each ``[B, N, …]``."""
+
+    observation: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    constraints: Constraints
+    info: dict[str, np.ndarray]
+
+
+class ParticleSimulator:
+    """``num_envs`` episodes of one scenario, stepped together.
+
+    Args:
+        scenario: a scenario name (see :data:`~torchrl_safe_marl.envs.scenarios.SCENARIOS`)
+            or a built :class:`Scenario`.
+        num_envs: number of worlds ``B``.
+        max_steps: episode length; an episode reaching it is truncated (mpe2's
+            ``max_cycles``, 25 by default).
+        seed: seed of the random initial states.
+        action_format: ``"force"`` — a vector in ``[-1, 1]^A`` per agent, the force is
+            ``accel · a``; ``"mpe"`` — mpe2's continuous ``2·D + 1`` vector in
+            ``[0, 1]`` (no-op, −x, +x, −y, +y, …) whose force is
+            ``accel · (a₂ − a₁, a₄ − a₃, …)``.
+        **scenario_kwargs: parameters of the scenario (``n_agents``, …).
+    """
+
+    def __init__(
+        self,
+        scenario: str | Scenario = "navigation",
+        num_envs: int = 1,
+        max_steps: int = 25,
+        seed: int | None = None,
+        action_format: str = "force",
+        **scenario_kwargs,
+    ) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+        if action_format not in ACTION_FORMATS:
+            raise ValueError(f"unknown action_format {action_format!r}; known: {ACTION_FORMATS}")
+        self.scenario = make_scenario(scenario, **scenario_kwargs)
+        if action_format == "mpe" and self.scenario.action_dim != self.scenario.dim_p:
+            raise ValueError(
+                f"action_format='mpe' needs a force action; scenario {self.scenario.name!r} "
+                f"has its own {self.scenario.action_dim}-dim action"
+            )
+        self.num_envs = int(num_envs)
+        self.max_steps = int(max_steps)
+        self.action_format = action_format
+        self.world = self.scenario.make_world(self.num_envs)
+        self.steps = np.zeros(self.num_envs, dtype=np.int64)  # [B] steps in the current episode
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def n_agents(self) -> int:
+        return self.scenario.n_agents
+
+    @property
+    def action_dim(self) -> int:
+        if self.action_format == "mpe":
+            return 2 * self.scenario.dim_p + 1
+        return self.scenario.action_dim
+
+    @property
+    def action_bounds(self) -> tuple[float, float]:
+        return (0.0, 1.0) if self.action_format == "mpe" else (-1.0, 1.0)
+
+    def seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, env_ids: np.ndarray | None = None) -> None:
+        """Start new episodes in the worlds ``env_ids`` (all when ``None``)."""
+        env_ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+        if env_ids.size:
+            self.scenario.reset_world(self.world, env_ids, self.rng)
+            self.world.state_changed()
+            self.steps[env_ids] = 0
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance every world by one step.
+
+        Args:
+            action: ``[B, N, A]`` actions; values outside the bounds are clipped.
+
+        Returns:
+            reward ``[B, N]``, terminated ``[B]``, truncated ``[B]``.
+
+        Raises:
+            ValueError: for a wrongly shaped action or one holding NaN.
+        """
+        action = np.asarray(action, dtype=np.float64)
+        expected = (self.num_envs, self.n_agents, self.action_dim)
+        if action.shape != expected:
+            raise ValueError(
+                f"action has shape {action.shape}; expected [num_envs, n_agents, action_dim] = {expected}"
+            )
+        if not np.isfinite(action).all():
+            raise ValueError("action holds NaN or inf values")
+        action = np.clip(action, *self.action_bounds)
+        if self.action_format == "mpe":
+            action = action[..., 2::2] - action[..., 1::2]  # mpe2 SimpleEnv._set_action
+        self.world.step(self.scenario.action_force(self.world, action))
+        self.scenario.after_step(self.world)
+        self.steps += 1
+        reward = self.scenario.reward(self.world)
+        terminated = self.scenario.terminated(self.world)
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        return reward, terminated, truncated
+
+    def observe(self) -> Observation:
+        """Observations, positions, constraints and metrics of the current state."""
+        world, scenario = self.world, self.scenario
+        constraints = scenario.constraints(world)
+        if constraints.jacobian is not None and self.action_format == "mpe":
+            # ∂u/∂a for u_d = a_{2d+2} − a_{2d+1}: the jacobian in the 2·D+1 action.
+            jacobian = np.zeros((*constraints.jacobian.shape[:-1], self.action_dim))
+            jacobian[..., 2::2] = constraints.jacobian
+            jacobian[..., 1::2] = -constraints.jacobian
+            constraints = Constraints(constraints.value, jacobian, constraints.partner)
+        return Observation(
+            observation=scenario.observation(world),
+            position=world.agent_pos.copy(),
+            velocity=world.agent_vel.copy(),
+            constraints=constraints,
+            info=scenario.info(world),
+        )
