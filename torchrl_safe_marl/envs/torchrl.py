@@ -173,11 +173,11 @@ class ParticleEnv(EnvBase):
     def _reset_mask(self, tensordict: TensorDictBase) -> np.ndarray | None:
         """Which worlds to reset: root ``_reset`` or any agent's group ``_reset``, ``[B]``."""
         masks = []
-        if "_reset" in tensordict.keys():
+        if "_reset" in tensordict:
             masks.append(tensordict.get("_reset").reshape(self.num_envs, -1).any(-1))
         for group in self.group_map:
             key = (group, "_reset")
-            if key in tensordict.keys(include_nested=True):
+            if key in tensordict:
                 masks.append(tensordict.get(key).reshape(self.num_envs, -1).any(-1))
         if not masks:
             return None
