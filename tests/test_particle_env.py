@@ -1,0 +1,146 @@
+"""The TorchRL ParticleEnv: specs, batching, resets, seeding, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_safe_marl.envs import ParticleEnv, make_env
+
+
+def test_navigation_env_passes_check_env_specs() -> None:
+    check_env_specs(ParticleEnv("navigation", num_envs=4, n_agents=3, seed=0))
+
+
+@pytest.mark.parametrize("action_format", ["force", "mpe"])
+def test_env_specs_hold_for_both_action_formats(action_format: str) -> None:
+    check_env_specs(ParticleEnv("navigation", num_envs=2, action_format=action_format, seed=0))
+
+
+def test_episode_is_truncated_at_max_steps() -> None:
+    env = ParticleEnv("navigation", num_envs=3, max_steps=7, seed=0)
+    rollout = env.rollout(7, break_when_any_done=False)
+    truncated = rollout["next", "truncated"].squeeze(-1)  # [B, T]
+    assert truncated[:, -1].all() and not truncated[:, :-1].any()
+    assert not rollout["next", "terminated"].any()
+    assert rollout["next", "agents", "truncated"][:, -1].all()
+
+
+def test_seeding_gives_reproducible_episodes() -> None:
+    def episode(seed: int) -> torch.Tensor:
+        env = ParticleEnv("navigation", num_envs=4, seed=seed)
+        torch.manual_seed(0)
+        return env.rollout(30, break_when_any_done=False)["next", "agents", "observation"]
+
+    torch.testing.assert_close(episode(3), episode(3))
+    assert not torch.allclose(episode(3), episode(4))
+
+
+def test_reset_of_one_env_leaves_the_others_untouched() -> None:
+    env = ParticleEnv("navigation", num_envs=4, seed=0)
+    td = env.reset()
+    for _ in range(3):
+        td["agents", "action"] = env.full_action_spec["agents", "action"].rand()
+        td = env.step(td)["next"]
+    before = td["agents", "observation"].clone()
+    reset_mask = torch.tensor([[False], [True], [False], [False]])
+    after = env.reset(td.set("_reset", reset_mask))["agents", "observation"]
+    torch.testing.assert_close(after[[0, 2, 3]], before[[0, 2, 3]])
+    assert not torch.allclose(after[1], before[1])
+
+
+def test_constraints_are_clearances_of_stopping_points() -> None:
+    env = ParticleEnv("navigation", num_envs=16, n_agents=3, seed=0)
+    td = env.rollout(5)[:, -1]["next"]
+    q = td["agents", "position"] + td["agents", "velocity"] * (0.1 / 0.25)  # [B, N, D]
+    pair_dist = torch.cdist(q, q) + torch.eye(3) * 1e9
+    nearest = pair_dist.sort(-1).values[..., :2]  # [B, N, 2]
+    torch.testing.assert_close(td["agents", "constraint"], 0.3 - nearest, atol=1e-5, rtol=0)
+
+
+def test_constraint_jacobian_predicts_next_constraint() -> None:
+    """c(s') ≈ c(s) + jacobianᵀ a, exactly up to the curvature of the distance."""
+    env = ParticleEnv("navigation", num_envs=64, n_agents=2, seed=1, n_agent_neighbors=1)
+    td = env.reset()
+    action = torch.zeros(64, 2, 2)
+    action[:, 0] = env.full_action_spec["agents", "action"].rand()[:, 0] * 0.2  # small move
+    partner = td["agents", "constraint_partner"][:, 0, 0]  # [B]
+    td["agents", "action"] = action
+    next_td = env.step(td)["next"]
+    apart = td["agents", "constraint"][:, 0, 0] < -0.1  # no contact force yet
+    same_partner = (next_td["agents", "constraint_partner"][:, 0, 0] == partner) & apart
+    predicted = td["agents", "constraint"][:, 0, 0] + (
+        td["agents", "constraint_jacobian"][:, 0, 0] * action[:, 0]
+    ).sum(-1)
+    gap = (next_td["agents", "constraint"][:, 0, 0] - predicted)[same_partner]
+    assert same_partner.sum() > 20
+    assert gap.abs().max() < 2e-3
+
+
+def test_wrongly_shaped_action_raises_naming_expected_shape() -> None:
+    env = ParticleEnv("navigation", num_envs=2, n_agents=3)
+    td = env.reset().set(("agents", "action"), torch.zeros(2, 3, 2))
+    env.step(td)
+    with pytest.raises(ValueError, match=r"\(2, 3, 2\)"):
+        env._step(td.set(("agents", "action"), torch.zeros(2, 3, 5)))
+
+
+def test_nan_action_raises() -> None:
+    env = ParticleEnv("navigation", num_envs=2)
+    td = env.reset().set(("agents", "action"), torch.full((2, 3, 2), float("nan")))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(td)
+
+
+def test_out_of_range_actions_are_clipped() -> None:
+    def positions(scale: float) -> torch.Tensor:
+        env = ParticleEnv("navigation", num_envs=1, seed=0)
+        td = env.reset().set(("agents", "action"), torch.ones(1, 3, 2) * scale)
+        return env.step(td)["next", "agents", "velocity"]
+
+    torch.testing.assert_close(positions(1.0), positions(100.0))
+
+
+def test_unknown_scenario_lists_known_names() -> None:
+    with pytest.raises(ValueError, match="known scenarios: .*navigation"):
+        ParticleEnv("spread")
+
+
+def test_unknown_scenario_parameter_is_named() -> None:
+    with pytest.raises(ValueError, match="n_agent'"):
+        make_env({"scenario": "navigation", "n_agent": 3})
+
+
+def test_collector_gathers_batched_frames() -> None:
+    env = ParticleEnv("navigation", num_envs=8, seed=0)
+    collector = Collector(
+        env,
+        policy=None,
+        frames_per_batch=200,
+        total_frames=400,
+        auto_register_policy_transforms=False,
+    )
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    assert batches[0].numel() == 200
+    assert batches[0]["next", "agents", "reward"].shape[-2:] == (3, 1)
+    # the collector resets finished worlds: 25-step episodes, new trajectories next batch
+    first, second = (batch["collector", "traj_ids"] for batch in batches)
+    assert first.unique().numel() == 8 and second.min() > first.max()
+
+
+def test_info_reports_coverage_distance_for_every_agent() -> None:
+    env = ParticleEnv("navigation", num_envs=2, seed=0)
+    td = env.reset()
+    distance = td["agents", "info", "distance"]  # [B, N, 1]
+    position = td["agents", "position"].numpy()
+    landmarks = (
+        position[:, :, None, :] + td["agents", "observation"][..., 4:10].reshape(2, 3, 3, 2).numpy()
+    )
+    expected = np.linalg.norm(position[:, :, None] - landmarks[:, :1], axis=-1).min(1).sum(-1)
+    np.testing.assert_allclose(distance[:, 0, 0].numpy(), expected, rtol=1e-5)
+    assert (distance == distance[:, :1]).all()
