@@ -1,0 +1,201 @@
+"""Specifications of the centralized, independent and k-nearest-neighbour critics."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_safe_marl.modules import (
+    CentralizedCritic,
+    IndependentCritic,
+    KNNCritic,
+    make_critic,
+)
+
+N_OBS, N_ACT = 6, 2
+VALUE = ("agents", "state_action_value")
+
+
+def _batch(n_agents: int, batch: int = 5, seed: int = 0) -> TensorDict:
+    generator = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "agents": TensorDict(
+                {
+                    "observation": torch.randn(batch, n_agents, N_OBS, generator=generator),
+                    "action": torch.rand(batch, n_agents, N_ACT, generator=generator) * 2 - 1,
+                    "position": torch.randn(batch, n_agents, 2, generator=generator),
+                },
+                batch_size=[batch, n_agents],
+            )
+        },
+        batch_size=[batch],
+    )
+
+
+def _critic(kind: str, n_agents: int, **kwargs):
+    if kind == "knn":
+        kwargs.setdefault("k", 2)
+    return make_critic(kind, N_OBS, N_ACT, n_agents, **kwargs)
+
+
+def _n_parameters(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+@pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
+def test_critic_writes_one_value_per_agent(kind):
+    critic = _critic(kind, n_agents=4)
+    out = critic(_batch(4))
+    assert out.get(VALUE).shape == (5, 4, 1)
+
+
+@pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
+def test_critic_accepts_extra_leading_dims(kind):
+    critic = _critic(kind, n_agents=4)
+    data = _batch(4, batch=6).reshape(2, 3)
+    value = critic(data.clone()).get(VALUE)
+    flat_value = critic(data.reshape(6)).get(VALUE)
+    assert value.shape == (2, 3, 4, 1)
+    torch.testing.assert_close(value.reshape(6, 4, 1), flat_value)
+
+
+@pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
+def test_action_with_substitution_dim_broadcasts_the_observation(kind):
+    critic = _critic(kind, n_agents=4)
+    data = _batch(4)
+    joint_action = torch.rand(5, 3, 4, N_ACT)  # 3 joint actions for each observation
+    broadcast = data.clone()
+    broadcast["agents"] = TensorDict(
+        {
+            "observation": data["agents", "observation"],
+            "position": data["agents", "position"],
+        },
+        batch_size=[5],
+    )
+    broadcast["agents", "action"] = joint_action
+    value = critic(broadcast).get(VALUE)
+    expanded = data.unsqueeze(1).expand(5, 3).clone()
+    expanded["agents", "action"] = joint_action
+    assert value.shape == (5, 3, 4, 1)
+    torch.testing.assert_close(value, critic(expanded).get(VALUE))
+
+
+@pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
+def test_own_action_key_substitutes_only_each_agents_own_action(kind):
+    n_agents = 4
+    critic = _critic(kind, n_agents=n_agents)
+    data = _batch(n_agents)
+    own_action = torch.rand(5, n_agents, N_ACT) * 2 - 1
+    with_own = data.clone()
+    with_own.set(critic.own_action_key, own_action)
+    value = critic(with_own).get(VALUE)  # [5, N, 1]
+    for agent in range(n_agents):
+        substituted = data.clone()
+        substituted["agents", "action"][:, agent] = own_action[:, agent]
+        expected = critic(substituted).get(VALUE)[:, agent]
+        torch.testing.assert_close(value[:, agent], expected)
+
+
+def test_centralized_value_depends_on_other_agents_actions():
+    critic = CentralizedCritic(N_OBS, N_ACT, n_agents=3)
+    data = _batch(3)
+    changed = data.clone()
+    changed["agents", "action"][:, 2] += 1.0
+    value, changed_value = critic(data).get(VALUE), critic(changed).get(VALUE)
+    assert not torch.allclose(value[:, 0], changed_value[:, 0])
+
+
+def test_independent_value_ignores_other_agents():
+    critic = IndependentCritic(N_OBS, N_ACT, n_agents=3)
+    data = _batch(3)
+    changed = data.clone()
+    changed["agents", "action"][:, 2] += 1.0
+    changed["agents", "observation"][:, 2] += 1.0
+    value, changed_value = critic(data).get(VALUE), critic(changed).get(VALUE)
+    torch.testing.assert_close(value[:, :2], changed_value[:, :2])
+    assert not torch.allclose(value[:, 2], changed_value[:, 2])
+
+
+def test_centralized_critic_has_the_parameters_of_a_centralized_multiagent_mlp():
+    from torchrl.modules import MultiAgentMLP
+
+    n_agents = 3
+    critic = CentralizedCritic(N_OBS, N_ACT, n_agents=n_agents)
+    reference = MultiAgentMLP(
+        N_OBS + N_ACT,
+        1,
+        n_agents,
+        centralized=True,
+        share_params=False,
+        depth=2,
+        num_cells=64,
+    )
+    assert _n_parameters(critic) == _n_parameters(reference)
+
+
+def test_knn_neighbours_are_the_k_nearest_other_agents_nearest_first():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=5, k=3)
+    position = torch.tensor([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [7.0, 0.0], [12.0, 0.0]])
+    neighbours = critic.neighbours(position)
+    expected = torch.tensor([[1, 2, 3], [0, 2, 3], [1, 0, 3], [2, 4, 1], [3, 2, 1]])
+    assert torch.equal(neighbours, expected)
+
+
+def test_knn_value_ignores_agents_beyond_the_k_nearest():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=4, k=1)
+    data = _batch(4, batch=1)
+    data["agents", "position"] = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [5.0, 0.0], [20.0, 0.0]]])
+    far = data.clone()
+    far["agents", "observation"][:, 3] += 1.0
+    far["agents", "action"][:, 3] = -far["agents", "action"][:, 3]
+    near = data.clone()
+    near["agents", "observation"][:, 1] += 1.0
+    value = critic(data.clone()).get(VALUE)
+    torch.testing.assert_close(critic(far).get(VALUE)[:, :2], value[:, :2])
+    assert not torch.allclose(critic(near).get(VALUE)[:, 0], value[:, 0])
+
+
+def test_knn_reads_positions_from_an_observation_slice():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=4, k=2, position_slice=(2, 4))
+    data = _batch(4)
+    from_key = KNNCritic(N_OBS, N_ACT, n_agents=4, k=2)
+    from_key.load_state_dict(critic.state_dict())
+    data["agents", "position"] = data["agents", "observation"][..., 2:4]
+    assert ("agents", "position") not in critic.in_keys
+    torch.testing.assert_close(critic(data.clone()).get(VALUE), from_key(data.clone()).get(VALUE))
+
+
+def test_shared_knn_input_and_parameter_count_do_not_grow_with_n_agents():
+    small = KNNCritic(N_OBS, N_ACT, n_agents=5, k=3)
+    large = KNNCritic(N_OBS, N_ACT, n_agents=50, k=3)
+    assert _n_parameters(small) == _n_parameters(large)
+    first_layer_small = next(m for m in small.modules() if isinstance(m, torch.nn.Linear))
+    first_layer_large = next(m for m in large.modules() if isinstance(m, torch.nn.Linear))
+    assert first_layer_small.in_features == first_layer_large.in_features == 4 * (N_OBS + N_ACT)
+
+
+def test_knn_critic_handles_fifty_agents():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=50, k=5)
+    value = critic(_batch(50, batch=64)).get(VALUE)
+    assert value.shape == (64, 50, 1)
+    assert torch.isfinite(value).all()
+
+
+def test_per_agent_knn_critic_has_one_network_per_agent():
+    shared = KNNCritic(N_OBS, N_ACT, n_agents=6, k=2, share_params=True)
+    per_agent = KNNCritic(N_OBS, N_ACT, n_agents=6, k=2, share_params=False)
+    assert _n_parameters(per_agent) == 6 * _n_parameters(shared)
+    assert per_agent(_batch(6)).get(VALUE).shape == (5, 6, 1)
+
+
+@pytest.mark.parametrize("k", [0, 4, 7])
+def test_knn_with_unusable_k_raises_naming_k_and_n(k):
+    with pytest.raises(ValueError, match=rf"k={k}.*n_agents=4"):
+        KNNCritic(N_OBS, N_ACT, n_agents=4, k=k)
+
+
+def test_make_critic_unknown_kind_lists_known_kinds():
+    with pytest.raises(ValueError, match="centralized.*independent.*knn"):
+        make_critic("attention", N_OBS, N_ACT, 3)

@@ -1,0 +1,32 @@
+"""TensorDict modules: actors, critics and exploration."""
+
+from torchrl_safe_marl.modules.actors import action_bounds_from_spec, make_actor
+from torchrl_safe_marl.modules.critics import (
+    CRITIC_KINDS,
+    CentralizedCritic,
+    IndependentCritic,
+    KNNCritic,
+    make_critic,
+)
+from torchrl_safe_marl.modules.exploration import (
+    EXPLORATION_KINDS,
+    AdaptiveParamNoise,
+    NoExploration,
+    OrnsteinUhlenbeckNoise,
+    make_exploration,
+)
+
+__all__ = [
+    "CRITIC_KINDS",
+    "EXPLORATION_KINDS",
+    "AdaptiveParamNoise",
+    "CentralizedCritic",
+    "IndependentCritic",
+    "KNNCritic",
+    "NoExploration",
+    "OrnsteinUhlenbeckNoise",
+    "action_bounds_from_spec",
+    "make_actor",
+    "make_critic",
+    "make_exploration",
+]

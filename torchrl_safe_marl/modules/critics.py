@@ -1,0 +1,460 @@
+r"""Multi-agent critics :math:`Q_i`: centralized, independent and k-nearest-neighbour.
+
+All critics share one tensordict interface, which is what
+:class:`~torchrl_safe_marl.objectives.MADDPGLoss` relies on:
+
+- ``in_keys``: ``[(group, "observation"), (group, "action")]``, plus
+  ``(group, "position")`` for the k-nearest-neighbour critic; tensors of shape
+  ``[*, N, O]``, ``[*, N, A]``, ``[*, N, D]``.
+- ``out_keys``: ``[(group, "state_action_value")]`` of shape ``[*, N, 1]``:
+  row ``i`` is :math:`Q_i`.
+- ``*`` may be any number of leading dims. An action with more leading dims
+  than the observation, ``[*, S, N, A]`` against ``[*, N, O]``, is read as
+  ``S`` joint actions for the same observations (the observation is broadcast);
+  this is how a loss evaluates several substituted joint actions in one call.
+- optional input ``own_action_key`` (default ``(group, "own_action")``), not
+  listed in ``in_keys``: when present, :math:`Q_i` is evaluated with agent
+  ``i``'s own action read from it and every other agent's action read from
+  ``(group, "action")``,
+
+  .. math::
+      Q_i(x, a_1, \ldots, a_{i-1}, \tilde a_i, a_{i+1}, \ldots, a_N),
+
+  the quantity of the MADDPG policy gradient (Lowe et al. 2017, eq. 6) with
+  :math:`\tilde a_i = \mu_i(o_i)`. Each critic computes it in a single pass over
+  ``N`` agents instead of ``N`` passes over the ``N x N`` substituted joint actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP, MultiAgentMLP
+
+__all__ = [
+    "CentralizedCritic",
+    "IndependentCritic",
+    "KNNCritic",
+    "make_critic",
+    "CRITIC_KINDS",
+]
+
+
+def _num_cells(num_cells: int | Sequence[int]) -> list[int]:
+    if isinstance(num_cells, int):
+        return [num_cells, num_cells]
+    return list(num_cells)
+
+
+def _align_leading(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Broadcasts ``tensor`` ``[*, N, F]`` to the leading dims of ``like`` ``[*, S, N, F']``.
+
+    Missing dims are inserted just before the agent dim, so that an observation
+    ``[*, N, O]`` is shared by all ``S`` joint actions ``[*, S, N, A]``.
+    """
+    extra = like.ndim - tensor.ndim
+    if extra > 0:
+        tensor = tensor.reshape(*tensor.shape[:-2], *((1,) * extra), *tensor.shape[-2:])
+    return tensor.expand(*like.shape[:-1], tensor.shape[-1])
+
+
+class _MultiAgentCritic(TensorDictModuleBase):
+    """Reads observations, actions (and an optional own action), writes :math:`Q_i` per agent."""
+
+    def __init__(
+        self,
+        n_agents: int,
+        *,
+        group: str,
+        observation_key: str,
+        action_key: str,
+        own_action_key: str,
+        value_key: str,
+        extra_in_keys: Sequence[NestedKey] = (),
+    ) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.observation_key = (group, observation_key)
+        self.action_key = (group, action_key)
+        self.own_action_key = (group, own_action_key)
+        self.value_key = (group, value_key)
+        self.in_keys = [self.observation_key, self.action_key, *extra_in_keys]
+        self.out_keys = [self.value_key]
+
+    def _read(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        action = tensordict.get(self.action_key)
+        own_action = tensordict.get(self.own_action_key, None)
+        if own_action is not None and own_action.ndim > action.ndim:
+            action = _align_leading(action, own_action)
+        elif own_action is not None:
+            own_action = _align_leading(own_action, action)
+        observation = _align_leading(tensordict.get(self.observation_key), action)
+        return observation, action, own_action
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation, action, own_action = self._read(tensordict)
+        value = self._value(tensordict, observation, action, own_action)
+        tensordict.set(self.value_key, value)
+        return tensordict
+
+    def _value(
+        self,
+        tensordict: TensorDictBase,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        own_action: torch.Tensor | None,
+    ) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class CentralizedCritic(_MultiAgentCritic):
+    r"""The MADDPG critic: :math:`Q_i(x, a_1, \ldots, a_N)` with :math:`x = (o_1, \ldots, o_N)`.
+
+    Agent ``i``'s critic is an MLP on the concatenation of every agent's
+    observation and action (Lowe et al. 2017, §4.1). It has the parameters and
+    outputs of ``MultiAgentMLP(centralized=True)``; it is evaluated as a
+    ``MultiAgentMLP(centralized=False)`` on an input whose row ``i`` is the joint
+    vector seen by :math:`Q_i`, which lets row ``i`` carry agent ``i``'s own
+    action from ``own_action_key`` (see the module docstring) at no extra cost.
+
+    Args:
+        n_agent_inputs (int): observation size ``O`` of one agent.
+        n_agent_actions (int): action size ``A`` of one agent.
+        n_agents (int): number of agents ``N``; the input size is ``N (O + A)``.
+
+    Keyword Args:
+        group (str): the agent group of the keys. Defaults to ``"agents"``.
+        share_params (bool): one critic for all agents. It then sees no agent
+            identity, so all :math:`Q_i` are equal unless their joint inputs
+            differ; fine with a shared reward. Defaults to ``False``.
+        num_cells (int or sequence of int): hidden sizes. Defaults to ``(64, 64)``.
+        activation_class (type): hidden activation. Defaults to :class:`~torch.nn.ReLU`.
+        observation_key, action_key, own_action_key, value_key (str): leaf names of
+            the keys under ``group``. Default to ``"observation"``, ``"action"``,
+            ``"own_action"`` and ``"state_action_value"``.
+        device (torch.device, optional): where to build the parameters.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = CentralizedCritic(18, 5, n_agents=3)
+        >>> td = TensorDict(
+        ...     {"agents": {"observation": torch.randn(4, 3, 18), "action": torch.rand(4, 3, 5)}},
+        ...     batch_size=[4],
+        ... )
+        >>> critic(td)["agents", "state_action_value"].shape
+        torch.Size([4, 3, 1])
+    """
+
+    def __init__(
+        self,
+        n_agent_inputs: int,
+        n_agent_actions: int,
+        n_agents: int,
+        *,
+        group: str = "agents",
+        share_params: bool = False,
+        num_cells: int | Sequence[int] = (64, 64),
+        activation_class: type[nn.Module] = nn.ReLU,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        own_action_key: str = "own_action",
+        value_key: str = "state_action_value",
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__(
+            n_agents,
+            group=group,
+            observation_key=observation_key,
+            action_key=action_key,
+            own_action_key=own_action_key,
+            value_key=value_key,
+        )
+        cells = _num_cells(num_cells)
+        self.net = MultiAgentMLP(
+            n_agent_inputs=n_agents * (n_agent_inputs + n_agent_actions),
+            n_agent_outputs=1,
+            n_agents=n_agents,
+            centralized=False,
+            share_params=share_params,
+            depth=len(cells),
+            num_cells=cells,
+            activation_class=activation_class,
+            device=device,
+        )
+
+    def _value(self, tensordict, observation, action, own_action):
+        n_agents = action.shape[-2]
+        if own_action is None:
+            joint = torch.cat([observation, action], -1).flatten(-2)  # [*, N (O + A)]
+            rows = joint.unsqueeze(-2).expand(*joint.shape[:-1], n_agents, joint.shape[-1])
+        else:
+            # row i: the joint action with agent i's own action in slot i
+            own_slot = torch.eye(n_agents, dtype=torch.bool, device=action.device).unsqueeze(-1)
+            actions = torch.where(own_slot, own_action.unsqueeze(-3), action.unsqueeze(-3))
+            observations = observation.unsqueeze(-3).expand(*actions.shape[:-1], -1)
+            rows = torch.cat([observations, actions], -1).flatten(-2)  # [*, N, N (O + A)]
+        return self.net(rows)  # [*, N, 1]
+
+
+class IndependentCritic(_MultiAgentCritic):
+    r"""The DDPG baseline: :math:`Q_i(o_i, a_i)` from agent ``i``'s own observation and action.
+
+    Args:
+        n_agent_inputs (int): observation size ``O`` of one agent.
+        n_agent_actions (int): action size ``A`` of one agent.
+        n_agents (int): number of agents ``N``.
+
+    Keyword Args:
+        group, share_params, num_cells, activation_class, observation_key,
+        action_key, own_action_key, value_key, device: as in :class:`CentralizedCritic`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = IndependentCritic(18, 5, n_agents=3)
+        >>> td = TensorDict(
+        ...     {"agents": {"observation": torch.randn(4, 3, 18), "action": torch.rand(4, 3, 5)}},
+        ...     batch_size=[4],
+        ... )
+        >>> critic(td)["agents", "state_action_value"].shape
+        torch.Size([4, 3, 1])
+    """
+
+    def __init__(
+        self,
+        n_agent_inputs: int,
+        n_agent_actions: int,
+        n_agents: int,
+        *,
+        group: str = "agents",
+        share_params: bool = False,
+        num_cells: int | Sequence[int] = (64, 64),
+        activation_class: type[nn.Module] = nn.ReLU,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        own_action_key: str = "own_action",
+        value_key: str = "state_action_value",
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__(
+            n_agents,
+            group=group,
+            observation_key=observation_key,
+            action_key=action_key,
+            own_action_key=own_action_key,
+            value_key=value_key,
+        )
+        cells = _num_cells(num_cells)
+        self.net = MultiAgentMLP(
+            n_agent_inputs=n_agent_inputs + n_agent_actions,
+            n_agent_outputs=1,
+            n_agents=n_agents,
+            centralized=False,
+            share_params=share_params,
+            depth=len(cells),
+            num_cells=cells,
+            activation_class=activation_class,
+            device=device,
+        )
+
+    def _value(self, tensordict, observation, action, own_action):
+        if own_action is not None:
+            action = own_action
+        return self.net(torch.cat([observation, action], -1))  # [*, N, 1]
+
+
+class KNNCritic(_MultiAgentCritic):
+    r"""A critic that sees agent ``i`` and its ``k`` nearest agents (seed 003, §3.4).
+
+    .. math::
+        Q_i\big(o_i, a_i, o_{j_1}, a_{j_1}, \ldots, o_{j_k}, a_{j_k}\big), \qquad
+        \|p_i - p_{j_1}\| \le \ldots \le \|p_i - p_{j_k}\|,
+
+    where :math:`j_1, \ldots, j_k \neq i` are the ``k`` agents nearest to agent ``i``
+    by position :math:`p`, in order of distance. The input size ``(k + 1)(O + A)``
+    does not depend on ``N``; with ``share_params=True`` (the default) neither does
+    the parameter count, and the same critic can be evaluated for any ``N > k``.
+    Neighbours are found for all agents at once with :func:`torch.topk` on the
+    pairwise distances and gathered in one batched call.
+
+    Args:
+        n_agent_inputs (int): observation size ``O`` of one agent.
+        n_agent_actions (int): action size ``A`` of one agent.
+        n_agents (int): number of agents ``N``.
+        k (int): number of neighbours, ``1 <= k < N``.
+
+    Keyword Args:
+        group (str): the agent group of the keys. Defaults to ``"agents"``.
+        share_params (bool): one critic for all agents. Defaults to ``True``.
+        num_cells (int or sequence of int): hidden sizes. Defaults to ``(64, 64)``.
+        activation_class (type): hidden activation. Defaults to :class:`~torch.nn.ReLU`.
+        position_key (str): leaf name of the positions ``[*, N, D]``. Defaults to ``"position"``.
+        position_slice (tuple of int, optional): read the positions from
+            ``observation[..., start:stop]`` instead of ``position_key``, e.g.
+            ``(2, 4)`` for the MPE observation (self velocity, then self position).
+            Defaults to ``None``.
+        observation_key, action_key, own_action_key, value_key, device: as in
+            :class:`CentralizedCritic`.
+
+    Raises:
+        ValueError: if ``k < 1`` or ``k >= n_agents``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = KNNCritic(6, 2, n_agents=50, k=3)
+        >>> td = TensorDict(
+        ...     {
+        ...         "agents": {
+        ...             "observation": torch.randn(4, 50, 6),
+        ...             "action": torch.rand(4, 50, 2),
+        ...             "position": torch.randn(4, 50, 2),
+        ...         }
+        ...     },
+        ...     batch_size=[4],
+        ... )
+        >>> critic(td)["agents", "state_action_value"].shape
+        torch.Size([4, 50, 1])
+    """
+
+    def __init__(
+        self,
+        n_agent_inputs: int,
+        n_agent_actions: int,
+        n_agents: int,
+        k: int,
+        *,
+        group: str = "agents",
+        share_params: bool = True,
+        num_cells: int | Sequence[int] = (64, 64),
+        activation_class: type[nn.Module] = nn.ReLU,
+        position_key: str = "position",
+        position_slice: tuple[int, int] | None = None,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        own_action_key: str = "own_action",
+        value_key: str = "state_action_value",
+        device: torch.device | str | None = None,
+    ) -> None:
+        self._check_k(k, n_agents)
+        self.position_slice = position_slice
+        self.position_key = None if position_slice is not None else (group, position_key)
+        super().__init__(
+            n_agents,
+            group=group,
+            observation_key=observation_key,
+            action_key=action_key,
+            own_action_key=own_action_key,
+            value_key=value_key,
+            extra_in_keys=[] if self.position_key is None else [self.position_key],
+        )
+        self.k = k
+        self.share_params = share_params
+        cells = _num_cells(num_cells)
+        in_features = (k + 1) * (n_agent_inputs + n_agent_actions)
+        if share_params:
+            self.net = MLP(
+                in_features=in_features,
+                out_features=1,
+                num_cells=cells,
+                activation_class=activation_class,
+                device=device,
+            )
+        else:
+            self.net = MultiAgentMLP(
+                n_agent_inputs=in_features,
+                n_agent_outputs=1,
+                n_agents=n_agents,
+                centralized=False,
+                share_params=False,
+                depth=len(cells),
+                num_cells=cells,
+                activation_class=activation_class,
+                device=device,
+            )
+
+    @staticmethod
+    def _check_k(k: int, n_agents: int) -> None:
+        if not 1 <= k < n_agents:
+            raise ValueError(
+                f"KNNCritic needs 1 <= k < n_agents neighbours, got k={k} with n_agents={n_agents}."
+            )
+
+    def neighbours(self, position: torch.Tensor) -> torch.Tensor:
+        """Indices of each agent's ``k`` nearest other agents, nearest first.
+
+        Args:
+            position (torch.Tensor): positions of shape ``[*, N, D]``.
+
+        Returns:
+            a long tensor of shape ``[*, N, k]``.
+        """
+        n_agents = position.shape[-2]
+        self._check_k(self.k, n_agents)
+        offsets = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*, N, N, D]
+        distance = offsets.pow(2).sum(-1)  # [*, N, N], squared: same order
+        self_mask = torch.eye(n_agents, dtype=torch.bool, device=position.device)
+        distance = distance.masked_fill(self_mask, float("inf"))
+        return distance.topk(self.k, dim=-1, largest=False, sorted=True).indices
+
+    def _value(self, tensordict, observation, action, own_action):
+        if self.position_slice is not None:
+            position = observation[..., self.position_slice[0] : self.position_slice[1]]
+        else:
+            position = _align_leading(tensordict.get(self.position_key), action)
+        index = self.neighbours(position)  # [*, N, k]
+        features = torch.cat([observation, action], -1)  # [*, N, F]
+        n_agents, n_features = features.shape[-2:]
+        pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)
+        neighbour_features = pool.gather(
+            -2, index.unsqueeze(-1).expand(*index.shape, n_features)
+        )  # [*, N, k, F]
+        if own_action is not None:
+            own_features = torch.cat([observation, own_action], -1)
+        else:
+            own_features = features
+        inputs = torch.cat([own_features, neighbour_features.flatten(-2)], -1)  # [*, N, (k+1) F]
+        return self.net(inputs)  # [*, N, 1]
+
+
+CRITIC_KINDS = {
+    "centralized": CentralizedCritic,
+    "independent": IndependentCritic,
+    "knn": KNNCritic,
+}
+
+
+def make_critic(
+    kind: str,
+    n_agent_inputs: int,
+    n_agent_actions: int,
+    n_agents: int,
+    **kwargs,
+) -> _MultiAgentCritic:
+    """Builds a critic by name.
+
+    Args:
+        kind (str): ``"centralized"`` (MADDPG), ``"independent"`` (DDPG) or
+            ``"knn"`` (k nearest neighbours; needs ``k=``).
+        n_agent_inputs (int): observation size ``O`` of one agent.
+        n_agent_actions (int): action size ``A`` of one agent.
+        n_agents (int): number of agents ``N``.
+        **kwargs: keyword arguments of the critic class.
+
+    Raises:
+        ValueError: for an unknown ``kind``.
+
+    Examples:
+        >>> critic = make_critic("knn", 6, 2, n_agents=10, k=3)
+        >>> critic.in_keys
+        [('agents', 'observation'), ('agents', 'action'), ('agents', 'position')]
+    """
+    if kind not in CRITIC_KINDS:
+        raise ValueError(f"Unknown critic kind {kind!r}; known kinds are {sorted(CRITIC_KINDS)}.")
+    return CRITIC_KINDS[kind](n_agent_inputs, n_agent_actions, n_agents, **kwargs)
