@@ -19,12 +19,15 @@ and the partner's sensitivity is the negated row. The same holds for obstacles
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import Constraints
 from torchrl_safe_marl.envs.world import World
 
 _EPS = 1e-9
+ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero sensitivity
 
 
 def stopping_points(world: World) -> np.ndarray:
@@ -39,7 +42,8 @@ def collision_constraints(
     obstacle_idx: np.ndarray | None = None,
     n_obstacle_neighbors: int = 0,
     margin: float = 0.0,
-    boundary: float | None = None,
+    boundary: float | Sequence[float] | None = None,
+    agent_pairs: np.ndarray | None = None,
 ) -> Constraints:
     """Collision (and boundary) constraints of every agent, nearest first.
 
@@ -50,7 +54,11 @@ def collision_constraints(
         obstacle_idx: entity indices of the obstacles, ``[M]``.
         n_obstacle_neighbors: number of nearest obstacles constrained against.
         margin: extra clearance added to the sum of radii.
-        boundary: half-width ``L`` of the arena, adds ``2·D`` wall constraints.
+        boundary: half-width ``L`` of the arena (one for every axis, or one per
+            axis), adds ``2·D`` wall constraints.
+        agent_pairs: ``[N, N]`` bool, which other agents each agent may be
+            constrained against (default: all). Slots left without an allowed
+            partner hold :data:`ABSENT_VALUE` with a zero jacobian and partner ``-1``.
 
     Returns:
         :class:`Constraints` with ``K = n_agent_neighbors + n_obstacle_neighbors
@@ -67,6 +75,9 @@ def collision_constraints(
         raise ValueError(
             f"n_obstacle_neighbors={n_obstacle_neighbors} must be in [0, {len(obstacle_idx)}]"
         )
+    allowed = ~np.eye(n_agents, dtype=bool)  # [N, N]
+    if agent_pairs is not None:
+        allowed &= np.asarray(agent_pairs, dtype=bool)
     q = stopping_points(world)  # [B, E, D]
     q_agents = q[:, :n_agents]  # [B, N, D]
     radius = world.entities.size
@@ -84,21 +95,27 @@ def collision_constraints(
         delta = q_agents[:, :, None, :] - q[:, None, others, :]  # [B, N, M, D]
         dist = np.sqrt(np.einsum("bnmd,bnmd->bnm", delta, delta))  # [B, N, M]
         if is_agent:
-            dist = np.where(np.eye(n_agents, dtype=bool), np.inf, dist)  # no self-pairs
+            dist = np.where(allowed, dist, np.inf)  # no self-pairs, no excluded pairs
         nearest = np.argsort(dist, axis=-1)[..., :count]  # [B, N, count]
         near_dist = np.take_along_axis(dist, nearest, axis=-1)
         near_delta = np.take_along_axis(delta, nearest[..., None], axis=2)  # [B, N, count, D]
         clearance = radius[:n_agents, None] + radius[others][nearest] + margin
-        values.append(clearance - near_dist)
-        directions.append(-near_delta / np.maximum(near_dist, _EPS)[..., None])  # ∂c/∂q_i
-        partners.append(others[nearest] if is_agent else np.full_like(nearest, -1))
+        absent = np.isinf(near_dist)  # [B, N, count]
+        values.append(np.where(absent, ABSENT_VALUE, clearance - near_dist))
+        direction = -near_delta / np.maximum(near_dist, _EPS)[..., None]  # ∂c/∂q_i
+        directions.append(np.where(absent[..., None], 0.0, direction))
+        partner = others[nearest] if is_agent else np.full_like(nearest, -1)
+        partners.append(np.where(absent, -1, partner))
 
     add_pairs(np.arange(n_agents), n_agent_neighbors, is_agent=True)
     add_pairs(obstacle_idx, n_obstacle_neighbors, is_agent=False)
     if boundary is not None:
         eye = np.eye(world.dim_p)
         walls = np.stack([sign * eye[d] for d in range(world.dim_p) for sign in (1.0, -1.0)])
-        wall_values = np.einsum("bnd,wd->bnw", q_agents, walls) + radius[:n_agents, None] - boundary
+        half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (world.dim_p,)), 2)
+        wall_values = (
+            np.einsum("bnd,wd->bnw", q_agents, walls) + radius[:n_agents, None] - half_width
+        )
         values.append(wall_values)
         directions.append(np.broadcast_to(walls, (num_envs, n_agents, *walls.shape)))
         partners.append(np.full(wall_values.shape, -1))

@@ -1,0 +1,59 @@
+"""Initial positions that keep entities apart, so that episodes start safe.
+
+mpe2 draws every position independently (``np_random.uniform(-1, +1, dim_p)``), so an
+episode may start with agents inside each other or inside an obstacle: the contact
+force then throws them apart and the first constraint values are violations that no
+action caused. The scenarios here draw the same uniform positions but redraw those
+that land too close to an entity already placed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def place_apart(
+    rng: np.random.Generator,
+    num_envs: int,
+    count: int,
+    low: float | Sequence[float],
+    high: float | Sequence[float],
+    dim_p: int,
+    min_distance: float,
+    avoid: np.ndarray | None = None,
+    max_tries: int = 100,
+) -> np.ndarray:
+    """Uniform positions in the box ``[low, high]``, at least ``min_distance`` apart.
+
+    Entities are placed one after the other; a draw closer than ``min_distance`` to
+    an entity placed before it (or to one of ``avoid``) is redrawn, in the worlds
+    where it is, up to ``max_tries`` times. A draw still too close after that is
+    kept: a crowded box gets the best effort instead of an endless loop.
+
+    Args:
+        rng: the random generator (the only source of randomness).
+        num_envs: number of worlds ``b`` to draw for.
+        count: entities to place in each world.
+        low: lower corner of the box, a scalar or ``[D]``.
+        high: upper corner of the box, a scalar or ``[D]``.
+        dim_p: position dimension ``D``.
+        min_distance: least distance between centres.
+        avoid: positions ``[b, F, D]`` already taken.
+
+    Returns:
+        Positions ``[b, count, D]``.
+    """
+    low = np.broadcast_to(np.asarray(low, dtype=np.float64), (dim_p,))
+    high = np.broadcast_to(np.asarray(high, dtype=np.float64), (dim_p,))
+    placed = np.zeros((num_envs, 0, dim_p)) if avoid is None else np.asarray(avoid)
+    for _ in range(count):
+        pos = rng.uniform(low, high, (num_envs, dim_p))  # [b, D]
+        for _ in range(max_tries):
+            too_close = (np.linalg.norm(placed - pos[:, None], axis=-1) < min_distance).any(-1)
+            if not too_close.any():
+                break
+            pos[too_close] = rng.uniform(low, high, (int(too_close.sum()), dim_p))
+        placed = np.concatenate([placed, pos[:, None]], axis=1)
+    return placed[:, placed.shape[1] - count :]
