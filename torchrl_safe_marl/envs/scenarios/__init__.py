@@ -6,8 +6,9 @@ import inspect
 
 from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.obstacles import Obstacles
 
-SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Navigation,)}
+SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Navigation, Obstacles)}
 
 
 def make_scenario(name: str | Scenario, **kwargs) -> Scenario:

@@ -1,0 +1,176 @@
+"""Cooperative navigation among static obstacles (seed 001, task 2).
+
+The landmarks of :mod:`.navigation` plus ``M`` static obstacles that collide with
+the agents: "the agents need to reach the landmarks without collision with other
+agents or obstacles. The agents do not have to occupy a specific landmark and can
+choose their own" (seed 001, §5.1). Observation of agent ``i``: the navigation
+layout followed by the obstacles::
+
+    [v_i (D), p_i (D), p_l − p_i for every landmark (L·D),
+     p_j − p_i for every other agent j in agent order ((N−1)·D),
+     zeros for the other agents' communication ((N−1)·2, if include_comm),
+     p_o − p_i for every obstacle (M·D)]
+
+Reward, seed 001 eq. (15)–(16) with navigation's ``local_ratio`` weighting::
+
+    r_i = (1 − local_ratio) · T_s + local_ratio · (C_a(i) + C_o(i)),
+    T_s = −Σ_l min_j ‖p_j − p_l‖,
+    C_a(i) = −#{agents i overlaps},  C_o(i) = −obstacle_penalty · #{obstacles i overlaps}
+
+Constraints: the ``n_agent_neighbors`` nearest other agents, then the
+``n_obstacle_neighbors`` nearest obstacles (see :mod:`.constraints`).
+Info: ``collisions`` (agents and obstacles overlapped), ``obstacle_collisions``,
+``distance`` (``−T_s``, the same for every agent), ``success`` (every landmark within
+0.1 of an agent). Agents and landmarks are drawn in ``[−1, 1]^D`` as in navigation,
+obstacles in ``[−0.9, 0.9]^D`` (mpe2 ``simple_tag``); agents apart from each other and
+obstacles apart from both (:func:`.placement.place_apart`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.placement import place_apart
+from torchrl_safe_marl.envs.world import EntitySpec, World
+
+OBSTACLE_COLOR = (0.1, 0.1, 0.1)
+
+
+class Obstacles(Navigation):
+    """Cooperative navigation with static obstacles.
+
+    Args:
+        n_agents: number of agents ``N`` (and of landmarks unless given).
+        n_obstacles: number of static obstacles ``M`` (seed 001: 2).
+        obstacle_size: obstacle radius (mpe2 ``simple_tag``: 0.2).
+        obstacle_penalty: weight of an obstacle collision against an agent collision.
+        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+            default ``min(2, M)``.
+        **navigation_kwargs: the parameters of :class:`.Navigation` (``n_landmarks``,
+            ``local_ratio``, ``agent_size``, ``n_agent_neighbors``,
+            ``constraint_margin``, ``include_comm``, ``terminate_on_success``).
+
+    Examples:
+        >>> from torchrl_safe_marl.envs.scenarios import make_scenario
+        >>> scenario = make_scenario("obstacles", n_agents=3, n_obstacles=2)
+        >>> world = scenario.make_world(num_envs=2)
+        >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> scenario.observation(world).shape
+        (2, 3, 22)
+    """
+
+    name = "obstacles"
+
+    def __init__(
+        self,
+        n_agents: int = 3,
+        n_obstacles: int = 2,
+        obstacle_size: float = 0.2,
+        obstacle_penalty: float = 1.0,
+        n_obstacle_neighbors: int | None = None,
+        n_landmarks: int | None = None,
+        local_ratio: float = 0.5,
+        agent_size: float = 0.15,
+        n_agent_neighbors: int | None = None,
+        constraint_margin: float = 0.0,
+        include_comm: bool = True,
+        terminate_on_success: bool = False,
+    ) -> None:
+        super().__init__(
+            n_agents,
+            n_landmarks=n_landmarks,
+            local_ratio=local_ratio,
+            agent_size=agent_size,
+            n_agent_neighbors=n_agent_neighbors,
+            constraint_margin=constraint_margin,
+            include_comm=include_comm,
+            terminate_on_success=terminate_on_success,
+        )
+        if int(n_obstacles) < 0:
+            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
+        self.n_obstacles = int(n_obstacles)
+        self.obstacle_size = float(obstacle_size)
+        self.obstacle_penalty = float(obstacle_penalty)
+        self.n_obstacle_neighbors = (
+            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
+        )
+        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
+            raise ValueError(
+                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
+            )
+
+    @property
+    def obstacle_idx(self) -> np.ndarray:
+        """Entity indices of the obstacles, ``[M]`` (after agents and landmarks)."""
+        start = self.n_agents + self.n_landmarks
+        return np.arange(start, start + self.n_obstacles)
+
+    def make_world(self, num_envs: int) -> World:
+        # 0: agent, 1: landmark, 2: obstacle; [E]
+        kind = np.repeat([0, 1, 2], [self.n_agents, self.n_landmarks, self.n_obstacles])
+        sizes = np.array([self.agent_size, 0.05, self.obstacle_size])[kind]
+        spec = EntitySpec.build(sizes, movable=kind == 0, collide=kind != 1)
+        return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
+
+    def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
+        num_reset, dim_p = len(env_ids), world.dim_p
+        agents = place_apart(rng, num_reset, self.n_agents, -1.0, 1.0, dim_p, 2 * self.agent_size)
+        landmarks = rng.uniform(-1.0, 1.0, (num_reset, self.n_landmarks, dim_p))
+        obstacles = place_apart(
+            rng,
+            num_reset,
+            self.n_obstacles,
+            -0.9,
+            0.9,
+            dim_p,
+            min_distance=self.obstacle_size + self.agent_size,
+            avoid=np.concatenate([agents, landmarks], axis=1),
+        )
+        world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
+        world.vel[env_ids] = 0.0
+
+    def obstacle_collisions(self, world: World) -> np.ndarray:
+        """Number of obstacles each agent overlaps, ``[B, N]``."""
+        agents = slice(0, self.n_agents)
+        return world.memo(
+            "obstacle_collisions",
+            lambda: pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1),
+        )
+
+    def observation(self, world: World) -> np.ndarray:
+        obstacles = world.pos[:, self.obstacle_idx]  # [B, M, D]
+        obstacle_rel = obstacles[:, None, :, :] - world.agent_pos[:, :, None, :]  # [B, N, M, D]
+        obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
+        return np.concatenate([super().observation(world), obstacle_rel], axis=-1)
+
+    def reward(self, world: World) -> np.ndarray:
+        penalty = self.obstacle_penalty * self.obstacle_collisions(world)  # [B, N]
+        return super().reward(world) - self.local_ratio * penalty
+
+    def constraints(self, world: World) -> Constraints:
+        return collision_constraints(
+            world,
+            self.force_jacobian(world),
+            n_agent_neighbors=self.n_agent_neighbors,
+            obstacle_idx=self.obstacle_idx,
+            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            margin=self.constraint_margin,
+        )
+
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        info = super().info(world)
+        obstacle_collisions = self.obstacle_collisions(world).astype(np.float64)
+        info["collisions"] = info["collisions"] + obstacle_collisions
+        info["obstacle_collisions"] = obstacle_collisions
+        return info
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        colors = super().entity_colors(world)
+        colors[self.obstacle_idx] = OBSTACLE_COLOR
+        return colors
+
+    def extra_repr(self) -> str:
+        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"
