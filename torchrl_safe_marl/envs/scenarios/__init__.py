@@ -5,10 +5,11 @@ from __future__ import annotations
 import inspect
 
 from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
+from torchrl_safe_marl.envs.scenarios.formation import Formation
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.obstacles import Obstacles
 
-SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Navigation, Obstacles)}
+SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Navigation, Obstacles, Formation)}
 
 
 def make_scenario(name: str | Scenario, **kwargs) -> Scenario:
