@@ -1,0 +1,315 @@
+"""Multi-UAV target navigation in 3-D (seed 000, the Safe-MADDPG UAV talk).
+
+Each of ``N`` UAVs flies to its own target. The action is the seed's
+``a_i = {pitch_i, yaw_i}``: a thrust of constant magnitude ``accel`` pointed at
+elevation ``θ = a_pitch·π/2`` and azimuth ``ψ = a_yaw·π``::
+
+    F_i = accel · (cos θ cos ψ, cos θ sin ψ, sin θ),
+
+integrated by the particle world (damping, speed limit ``max_speed``). The force is
+not linear in the action, so :meth:`UAV.force_jacobian` is ``None`` and a safety
+layer needs the learned constraint model. With ``ground`` the arena is bounded below
+by ``z = 0``: a UAV reaching it rests there (``p_z ← max(p_z, r)``, and
+``v_z ← max(v_z, 0)`` while ``p_z ≤ r``).
+
+Observation of UAV ``i``, the seed's tuple ``{P_i, V_i, P_target, ∪_{j≠i} P_j}`` in
+absolute coordinates::
+
+    [p_i (3), v_i (3), p_target_i (3), p_j for every other UAV j in agent order (3·(N−1)),
+     p_o for every obstacle (3·M)]
+
+Reward ``"table"`` (seed 000's reward table), with ``α`` the angle between the UAV's
+velocity and the direction to its target, and ``d, d_prev`` its distance to the
+target after and before the step. The rows overlap (``α < 0.1`` also satisfies
+``α < 1.5``); the most specific row applies, so a step earns one of::
+
+    −4  if α ≥ 1.5 (also when the UAV is at rest: α is then taken as π/2)
+    +10 if α < 0.1 and d < d_prev      −2 if α < 0.1 and d > d_prev
+    +5  if 0.1 ≤ α < 1.5 and d < d_prev −2 if 0.1 ≤ α < 1.5 and d > d_prev
+     0  if α < 1.5 and d = d_prev
+
+plus ``−collision_penalty`` (seed: 10) for every UAV and obstacle overlapped.
+Reward ``"shaped"``: ``−d − collision_penalty · collisions``.
+
+``d_prev`` is scenario state: :meth:`UAV.after_step` moves the distance of the state
+before the step into ``prev_distance`` ``[B, N]`` and records the new one; a reset
+sets both for the reset worlds, so the first step of an episode compares with its
+start. One instance therefore drives one world.
+
+Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other UAVs,
+the ``n_obstacle_neighbors`` nearest obstacles, and with ``ground`` the floor
+``r_i − q_i,z ≤ 0`` on the stopping point ``q``. Info: ``collisions`` (UAVs and
+obstacles overlapped), ``distance`` (to the UAV's own target), ``success``
+(within ``capture_radius`` of it), ``angle`` (``α``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    collision_constraints,
+    pair_collisions,
+    stopping_points,
+)
+from torchrl_safe_marl.envs.scenarios.placement import place_apart
+from torchrl_safe_marl.envs.world import EntitySpec, World
+
+REWARDS = ("table", "shaped")
+TARGET_COLOR = (0.6, 0.6, 0.95)
+OBSTACLE_COLOR = (0.1, 0.1, 0.1)
+_EPS = 1e-9
+
+
+class UAV(Scenario):
+    """3-D target navigation of UAVs steered by pitch and yaw.
+
+    Args:
+        n_agents: number of UAVs ``N`` (seed 000: 3 and 5).
+        n_obstacles: number of static obstacles ``M``.
+        obstacle_size: obstacle radius.
+        uav_size: UAV radius.
+        accel: thrust per unit mass.
+        max_speed: speed limit of the UAVs.
+        reward: ``"table"`` (the seed's table) or ``"shaped"`` (negative distance).
+        collision_penalty: cost of each UAV or obstacle overlapped (seed: 10).
+        ground: bound the arena below by ``z = 0``.
+        n_agent_neighbors: other UAVs each UAV has a collision constraint for,
+            default ``min(2, N − 1)``.
+        n_obstacle_neighbors: obstacles each UAV has a collision constraint for,
+            default ``min(2, M)``.
+        constraint_margin: clearance added to the sum of radii in the constraints.
+        capture_radius: distance to the target that counts as reached.
+
+    Examples:
+        >>> from torchrl_safe_marl.envs.scenarios import make_scenario
+        >>> scenario = make_scenario("uav", n_agents=3)
+        >>> world = scenario.make_world(num_envs=2)
+        >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> scenario.observation(world).shape
+        (2, 3, 15)
+    """
+
+    name = "uav"
+    dim_p = 3
+
+    def __init__(
+        self,
+        n_agents: int = 3,
+        n_obstacles: int = 0,
+        obstacle_size: float = 0.2,
+        uav_size: float = 0.1,
+        accel: float = 2.0,
+        max_speed: float = 1.0,
+        reward: str = "table",
+        collision_penalty: float = 10.0,
+        ground: bool = True,
+        n_agent_neighbors: int | None = None,
+        n_obstacle_neighbors: int | None = None,
+        constraint_margin: float = 0.0,
+        capture_radius: float = 0.1,
+    ) -> None:
+        super().__init__(n_agents)
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; known: {REWARDS}")
+        if int(n_obstacles) < 0:
+            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
+        self.n_obstacles = int(n_obstacles)
+        self.obstacle_size = float(obstacle_size)
+        self.uav_size = float(uav_size)
+        self.accel = float(accel)
+        self.max_speed = float(max_speed)
+        self.reward_kind = reward
+        self.collision_penalty = float(collision_penalty)
+        self.ground = ground
+        self.n_agent_neighbors = (
+            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
+        )
+        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
+            raise ValueError(
+                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
+            )
+        self.n_obstacle_neighbors = (
+            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
+        )
+        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
+            raise ValueError(
+                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
+            )
+        self.constraint_margin = float(constraint_margin)
+        self.capture_radius = float(capture_radius)
+        self._others = np.array(
+            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
+            dtype=int,
+        ).reshape(self.n_agents, self.n_agents - 1)
+        self.prev_distance = np.zeros((0, self.n_agents))  # [B, N] before the last step
+        self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state
+
+    @property
+    def action_dim(self) -> int:
+        return 2  # pitch, yaw
+
+    @property
+    def target_slice(self) -> slice:
+        return slice(self.n_agents, 2 * self.n_agents)
+
+    @property
+    def obstacle_idx(self) -> np.ndarray:
+        """Entity indices of the obstacles, ``[M]`` (after UAVs and targets)."""
+        return np.arange(2 * self.n_agents, 2 * self.n_agents + self.n_obstacles)
+
+    def make_world(self, num_envs: int) -> World:
+        # 0: UAV, 1: target, 2: obstacle; [E]
+        kind = np.repeat([0, 1, 2], [self.n_agents, self.n_agents, self.n_obstacles])
+        spec = EntitySpec.build(
+            np.array([self.uav_size, 0.05, self.obstacle_size])[kind],
+            movable=kind == 0,
+            collide=kind != 1,
+            max_speed=np.where(kind == 0, self.max_speed, np.inf),
+        )
+        self.prev_distance = np.zeros((num_envs, self.n_agents))
+        self._last_distance = np.zeros((num_envs, self.n_agents))
+        return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
+
+    def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
+        num_reset, size = len(env_ids), self.uav_size
+        low, high = (-1.0, -1.0, size), (1.0, 1.0, 1.0)
+        uavs = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
+        targets = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
+        obstacles = place_apart(
+            rng,
+            num_reset,
+            self.n_obstacles,
+            (-0.9, -0.9, 0.0),
+            (0.9, 0.9, 0.9),
+            3,
+            size + self.obstacle_size,
+            avoid=np.concatenate([uavs, targets], axis=1),
+        )
+        world.pos[env_ids] = np.concatenate([uavs, targets, obstacles], axis=1)
+        world.vel[env_ids] = 0.0
+        distance = np.linalg.norm(uavs - targets, axis=-1)  # [b, N]
+        self.prev_distance[env_ids] = distance
+        self._last_distance[env_ids] = distance
+
+    # ---- dynamics ------------------------------------------------------------------
+    def action_force(self, world: World, action: np.ndarray) -> np.ndarray:
+        pitch = action[..., 0] * (np.pi / 2.0)  # θ, [B, N]
+        yaw = action[..., 1] * np.pi  # ψ, [B, N]
+        direction = np.stack(
+            [np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=-1
+        )
+        return self.accel * direction  # [B, N, 3]
+
+    def force_jacobian(self, world: World) -> np.ndarray | None:
+        return None  # the thrust direction is not linear in (pitch, yaw)
+
+    def after_step(self, world: World) -> None:
+        if self.ground:
+            pos, vel = world.agent_pos, world.agent_vel  # views, [B, N, 3]
+            grounded = pos[..., 2] <= self.uav_size  # [B, N]
+            pos[..., 2] = np.maximum(pos[..., 2], self.uav_size)
+            vel[..., 2] = np.where(grounded, np.maximum(vel[..., 2], 0.0), vel[..., 2])
+            world.state_changed()
+        self.prev_distance = self._last_distance
+        self._last_distance = self.target_distance(world).copy()
+
+    # ---- per-step quantities -------------------------------------------------------------
+    def target_distance(self, world: World) -> np.ndarray:
+        """Distance of every UAV to its own target, ``[B, N]``."""
+        return world.memo(
+            "target_distance",
+            lambda: np.linalg.norm(world.pos[:, self.target_slice] - world.agent_pos, axis=-1),
+        )
+
+    def heading_angle(self, world: World) -> np.ndarray:
+        """Angle ``α`` between each UAV's velocity and its target direction, ``[B, N]``."""
+
+        def compute() -> np.ndarray:
+            to_target = world.pos[:, self.target_slice] - world.agent_pos  # [B, N, 3]
+            vel = world.agent_vel
+            norms = np.linalg.norm(vel, axis=-1) * np.linalg.norm(to_target, axis=-1)
+            cosine = np.einsum("bnd,bnd->bn", vel, to_target) / np.maximum(norms, _EPS)
+            return np.arccos(np.clip(cosine, -1.0, 1.0))
+
+        return world.memo("heading_angle", compute)
+
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of UAVs and obstacles each UAV overlaps, ``[B, N]``."""
+
+        def compute() -> np.ndarray:
+            agents = slice(0, self.n_agents)
+            with_agents = pair_collisions(world, agents, agents).sum(axis=-1)
+            with_obstacles = pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1)
+            return with_agents + with_obstacles
+
+        return world.memo("collisions", compute)
+
+    def observation(self, world: World) -> np.ndarray:
+        pos = world.agent_pos  # [B, N, 3]
+        num_envs, n_agents = world.num_envs, self.n_agents
+        parts = [
+            pos,
+            world.agent_vel,
+            world.pos[:, self.target_slice],
+            pos[:, self._others, :].reshape(num_envs, n_agents, -1),
+            np.broadcast_to(
+                world.pos[:, None, self.obstacle_idx, :].reshape(num_envs, 1, -1),
+                (num_envs, n_agents, 3 * self.n_obstacles),
+            ),
+        ]
+        return np.concatenate(parts, axis=-1)
+
+    def table_reward(self, world: World) -> np.ndarray:
+        """The seed's heading/progress table, most specific row, ``[B, N]``."""
+        angle = self.heading_angle(world)
+        distance = self.target_distance(world)
+        progress = np.sign(self.prev_distance - distance)  # +1 closer, −1 farther, [B, N]
+        gain = np.where(angle < 0.1, 10.0, 5.0)
+        aligned = np.where(progress > 0, gain, np.where(progress < 0, -2.0, 0.0))
+        return np.where(angle >= 1.5, -4.0, aligned)
+
+    def reward(self, world: World) -> np.ndarray:
+        penalty = self.collision_penalty * self.collisions(world)
+        if self.reward_kind == "table":
+            return self.table_reward(world) - penalty
+        return -self.target_distance(world) - penalty
+
+    def constraints(self, world: World) -> Constraints:
+        collision = collision_constraints(
+            world,
+            None,
+            n_agent_neighbors=self.n_agent_neighbors,
+            obstacle_idx=self.obstacle_idx,
+            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            margin=self.constraint_margin,
+        )
+        if not self.ground:
+            return collision
+        floor = self.uav_size - stopping_points(world)[:, : self.n_agents, 2]  # [B, N]
+        return Constraints(
+            value=np.concatenate([collision.value, floor[..., None]], axis=-1),
+            jacobian=None,
+            partner=np.concatenate([collision.partner, np.full(floor.shape + (1,), -1)], axis=-1),
+        )
+
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        distance = self.target_distance(world)
+        return {
+            "collisions": self.collisions(world).astype(np.float64),
+            "distance": distance,
+            "success": (distance < self.capture_radius).astype(np.float64),
+            "angle": self.heading_angle(world),
+        }
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        colors = super().entity_colors(world)
+        colors[self.target_slice] = TARGET_COLOR
+        colors[self.obstacle_idx] = OBSTACLE_COLOR
+        return colors
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, reward={self.reward_kind!r}"
+        )
