@@ -10,9 +10,10 @@ from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.obstacles import Obstacles
 from torchrl_safe_marl.envs.scenarios.tag import Tag
 from torchrl_safe_marl.envs.scenarios.uav import UAV
+from torchrl_safe_marl.envs.scenarios.unicycle import Unicycle
 
 SCENARIOS: dict[str, type[Scenario]] = {
-    cls.name: cls for cls in (Navigation, Obstacles, Formation, UAV, Tag)
+    cls.name: cls for cls in (Navigation, Obstacles, Formation, UAV, Tag, Unicycle)
 }
 
 
