@@ -63,6 +63,7 @@ def test_constraints_are_clearances_of_stopping_points() -> None:
 
 def test_constraint_jacobian_predicts_next_constraint() -> None:
     """c(s') ≈ c(s) + jacobianᵀ a, exactly up to the curvature of the distance."""
+    torch.manual_seed(0)
     env = ParticleEnv("navigation", num_envs=64, n_agents=2, seed=1, n_agent_neighbors=1)
     td = env.reset()
     action = torch.zeros(64, 2, 2)

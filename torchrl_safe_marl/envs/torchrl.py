@@ -15,6 +15,7 @@ key                                        shape            meaning
 ``(group, "constraint_partner")``          ``[B, n, K]``    agent a constraint couples to, or −1
 ``(group, "position")``, ``"velocity"``    ``[B, n, D]``    agent state
 ``(group, "info", name)``                  ``[B, n, 1]``    metrics: collisions, distance, …
+``"entity_position"``                      ``[B, M, D]``    landmarks, obstacles, … (non-agents)
 ``"done"``, ``"terminated"``, ``"truncated"``  ``[B, 1]``    episode flags (also per group)
 =========================================  ===============  ====================================
 
@@ -144,6 +145,10 @@ class ParticleEnv(EnvBase):
             )
         for key in ("done", "terminated", "truncated"):
             done[key] = _done_spec((num_envs, 1), device)
+        n_others = self.simulator.world.n_entities - self.n_agents
+        observation["entity_position"] = Unbounded(
+            shape=(num_envs, n_others, self.scenario.dim_p), dtype=torch.float32, device=device
+        )
         self.observation_spec = Composite(observation, shape=self.batch_size, device=device)
         self.action_spec = Composite(action, shape=self.batch_size, device=device)
         self.reward_spec = Composite(reward, shape=self.batch_size, device=device)
@@ -202,6 +207,7 @@ class ParticleEnv(EnvBase):
             "truncated": tensor(truncated[:, None], torch.bool),
         }
         source: dict[str, object] = dict(root_flags)
+        source["entity_position"] = tensor(self.simulator.world.pos[:, self.n_agents :])
         for group, agents in self.group_map.items():
             n_group = len(range(self.n_agents)[agents])
             shape = (num_envs, n_group)

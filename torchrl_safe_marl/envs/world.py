@@ -108,11 +108,16 @@ class World:
             raise ValueError(f"n_agents={self.n_agents} exceeds the {n_entities} entities")
         self.pos = np.zeros((self.num_envs, n_entities, self.dim_p))
         self.vel = np.zeros((self.num_envs, n_entities, self.dim_p))
-        # Pairs that exert contact forces on each other, [E, E] (no self-contact).
-        collide = self.entities.collide
-        self._contact_pairs = collide[:, None] & collide[None, :] & ~np.eye(n_entities, dtype=bool)
-        self._pair_radius = self.entities.size[:, None] + self.entities.size[None, :]  # [E, E]
         self._movable_idx = np.flatnonzero(self.entities.movable)
+        # Contact forces act between colliding entities only: on the movable colliders
+        # (rows) from every collider (columns), no self-contact.
+        colliders = np.flatnonzero(self.entities.collide)
+        self._contact_rows = np.intersect1d(self._movable_idx, colliders)
+        self._contact_cols = colliders
+        self._contact_rows_in_movable = np.searchsorted(self._movable_idx, self._contact_rows)
+        self._not_self = self._contact_rows[:, None] != colliders[None, :]  # [R, C]
+        size = self.entities.size
+        self._pair_radius = size[self._contact_rows, None] + size[None, colliders]  # [R, C]
         self._memo: dict[str, np.ndarray] = {}
 
     def memo(self, key: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
@@ -150,18 +155,17 @@ class World:
         Follows ``World.get_collision_force`` in mpe2: the force on ``a`` from ``b`` is
         ``contact_force · (p_a − p_b)/‖p_a − p_b‖ · k·log(1 + exp(−(‖p_a − p_b‖ − r_a − r_b)/k))``.
         """
-        movable = self._movable_idx
-        pairs = self._contact_pairs[movable]  # [M, E]
-        if not pairs.any():
-            return np.zeros((self.num_envs, len(movable), self.dim_p))
-        delta = self.pos[:, movable, None, :] - self.pos[:, None, :, :]  # [B, M, E, D]
-        dist = np.sqrt(np.einsum("bmed,bmed->bme", delta, delta))  # [B, M, E]
+        force = np.zeros((self.num_envs, len(self._movable_idx), self.dim_p))
+        if len(self._contact_rows) == 0 or len(self._contact_cols) < 2:
+            return force
+        delta = self.pos[:, self._contact_rows, None, :] - self.pos[:, None, self._contact_cols, :]
+        dist = np.sqrt(np.einsum("brcd,brcd->brc", delta, delta))  # [B, R, C]
         k = self.contact_margin
-        penetration = np.logaddexp(0.0, -(dist - self._pair_radius[movable]) / k) * k
-        magnitude = np.where(
-            pairs, self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE), 0.0
-        )
-        return np.einsum("bme,bmed->bmd", magnitude, delta)
+        penetration = np.logaddexp(0.0, -(dist - self._pair_radius) / k) * k
+        magnitude = self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE)
+        magnitude *= self._not_self
+        force[:, self._contact_rows_in_movable] = np.einsum("brc,brcd->brd", magnitude, delta)
+        return force
 
     def step(self, agent_force: np.ndarray) -> None:
         """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``."""

@@ -1,0 +1,12 @@
+# MADDPG (Lowe et al. 2017): decentralised actors, per-agent critics.
+name: maddpg
+gamma: 0.95                # discount
+tau: 0.01                  # target-network soft update rate (SoftUpdate)
+lr_actor: 0.01             # Adam learning rate of the actors
+lr_critic: 0.01            # Adam learning rate of the critics
+others_actions: batch      # batch: other agents' actions from the replay batch (the paper);
+                           # policy: recomputed by their current actors (TorchRL DDPGLoss)
+policy_reg_coef: 0.001     # 1e-3·mean(pre-tanh action²), the reference implementation's regulariser
+max_grad_norm: 0.5         # gradient clipping (reference implementation: 0.5)
+share_params: false        # one actor for all agents (homogeneous teams)
+num_cells: [64, 64]        # actor hidden layers (paper 2×64; seed 003 uses 2×128)

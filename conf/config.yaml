@@ -1,0 +1,50 @@
+# One training run: MADDPG on cooperative navigation by default.
+# Every knob is overridable from the command line, e.g.
+#   python -m torchrl_safe_marl.train critic=knn critic.k=2 env.n_agents=5
+#   python -m torchrl_safe_marl.train -m exploration=ou,gaussian,param_noise seed=0,1,2
+defaults:
+  - env: navigation          # conf/env/<scenario>.yaml
+  - algo: maddpg             # maddpg | iddpg
+  - critic: centralized      # centralized | independent | knn
+  - exploration: gaussian    # gaussian | ou | param_noise | none
+  - safety: "off"            # off (the safety layer is configured in conf/safety/)
+  - logger: tensorboard      # tensorboard | csv | none
+  - _self_
+
+seed: 0                      # seeds torch, the envs and the replay buffer sampling
+device: cpu                  # where the networks and the update run
+
+collector:
+  frames_per_batch: 1000     # env frames (worlds × steps) collected between training rounds
+  total_frames: 400_000      # frames of the whole run
+  init_random_frames: 10_000 # uniformly random actions first, to fill the buffer
+
+buffer:
+  size: 1_000_000            # replay capacity in frames (MADDPG: 1e6)
+  batch_size: 1024           # transitions per gradient step (MADDPG: 1024)
+
+train:
+  updates_per_batch: 10      # gradient steps per collected batch: the update-to-data ratio
+                             # is updates_per_batch · batch_size / frames_per_batch
+
+eval:
+  interval_frames: 20_000    # evaluate the deterministic policy every this many frames
+  episodes: 100              # evaluation episodes (run as that many parallel worlds)
+
+checkpoint:
+  interval_frames: 100_000   # save networks, optimisers, exploration state and counters
+
+resume: null                 # path of a checkpoint to continue from
+progress_bar: true           # tqdm bar with the current reward
+run_dir: ${hydra:runtime.output_dir}  # logs, checkpoints and plots of this run
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    config:
+      override_dirname:
+        exclude_keys: [resume]

@@ -1,0 +1,2 @@
+# No exploration noise: the deterministic policy collects the data.
+kind: none

@@ -1,0 +1,2 @@
+# TorchRL TensorboardLogger: curves under <run_dir>/tensorboard.
+backend: tensorboard

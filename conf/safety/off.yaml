@@ -1,0 +1,2 @@
+# No safety layer: the policy's action goes to the env unchanged.
+enabled: false

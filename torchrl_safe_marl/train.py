@@ -1,0 +1,145 @@
+"""Hydra entry point: ``python -m torchrl_safe_marl.train [overrides]``.
+
+Composes ``conf/config.yaml``, builds the env, policy, critic and loss, and runs
+collection and training rounds with periodic evaluation and checkpoints. TensorBoard
+curves go to ``<run_dir>/tensorboard`` and checkpoints to ``<run_dir>/checkpoints``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_safe_marl.training.config import validate
+from torchrl_safe_marl.training.loggers import build_logger, log_scalars
+from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of
+from torchrl_safe_marl.training.update import gradient_step
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    """Run one training job; returns the final evaluation metrics."""
+    validate(cfg)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    run_dir = Path(cfg.run_dir)
+    env = builders.build_env(cfg, seed=cfg.seed)
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    group = builders.agents_of(env).group
+    actor = builders.build_actor(cfg, env)
+    exploration = builders.build_exploration(cfg, env, actor)
+    policy = builders.build_policy(actor, exploration)
+    loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
+    optimizers = builders.build_optimizers(cfg, loss)
+    counters = {"frames": 0, "updates": 0}
+    if cfg.resume:
+        state = load_checkpoint(cfg.resume)
+        loss.load_state_dict(state["loss"])
+        policy.load_state_dict(state["policy"])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])
+        counters.update(state["counters"])
+    logger = build_logger(cfg, run_dir)
+    buffer = builders.build_replay_buffer(cfg)
+    collector = builders.build_collector(cfg, env, policy, counters["frames"])
+    checkpoint_dir = run_dir / "checkpoints"
+
+    def checkpoint() -> Path:
+        return save_checkpoint(
+            checkpoint_dir,
+            counters["frames"],
+            {
+                "loss": loss.state_dict(),
+                "policy": policy.state_dict(),
+                "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+                "counters": dict(counters),
+                "config": OmegaConf.to_yaml(cfg, resolve=True),
+            },
+        )
+
+    max_steps = cfg.env.max_steps
+    next_eval = counters["frames"] + cfg.eval.interval_frames
+    next_checkpoint = counters["frames"] + cfg.checkpoint.interval_frames
+    progress = tqdm(
+        total=cfg.collector.total_frames,
+        initial=counters["frames"],
+        disable=not cfg.progress_bar,
+        unit="frames",
+        dynamic_ncols=True,
+    )
+    stats = {}
+    start = time.perf_counter()
+    for batch in collector:
+        frames = batch.numel()
+        counters["frames"] += frames
+        buffer.extend(batch.reshape(-1))
+        exploration.step(frames)
+        train_stats = {}
+        if (
+            counters["frames"] >= cfg.collector.init_random_frames
+            and len(buffer) >= cfg.buffer.batch_size
+        ):
+            for _ in range(cfg.train.updates_per_batch):
+                train_stats = gradient_step(
+                    loss, optimizers, target_updater, buffer.sample(), cfg.algo.max_grad_norm
+                )
+                counters["updates"] += 1
+            if hasattr(exploration, "adapt"):
+                exploration.adapt(buffer.sample())
+            collector.update_policy_weights_()
+        episodes = mean_of(completed_episodes(batch, group))
+        elapsed = time.perf_counter() - start
+        log_scalars(logger, "train", {**episodes, **train_stats}, counters["frames"])
+        log_scalars(
+            logger,
+            "train",
+            {
+                "sigma": float(exploration.sigma),
+                "frames_per_s": counters["frames"] / elapsed,
+                "updates": counters["updates"],
+            },
+            counters["frames"],
+        )
+        if counters["frames"] >= next_eval:
+            stats = evaluate(eval_env, actor, group, max_steps)
+            log_scalars(logger, "eval", stats, counters["frames"])
+            next_eval += cfg.eval.interval_frames
+        if counters["frames"] >= next_checkpoint:
+            checkpoint()
+            next_checkpoint += cfg.checkpoint.interval_frames
+        progress.update(frames)
+        postfix = {"train_reward": episodes.get("episode_reward", float("nan"))}
+        if stats:
+            postfix["eval_reward"] = stats["episode_reward"]
+        progress.set_postfix({k: f"{v:.1f}" for k, v in postfix.items()})
+    progress.close()
+    collector.shutdown()
+    stats = evaluate(eval_env, actor, group, max_steps)
+    log_scalars(logger, "eval", stats, counters["frames"])
+    path = checkpoint()
+    print(
+        f"final deterministic evaluation over {cfg.eval.episodes} episodes: "
+        + ", ".join(f"{k}={v:.2f}" for k, v in stats.items())
+    )
+    print(f"run directory:   {run_dir}")
+    if cfg.logger.backend == "tensorboard":
+        print(f"TensorBoard:     tensorboard --logdir {run_dir / 'tensorboard'}")
+    print(f"checkpoint:      {path}")
+    return stats
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Hydra app; returns the final evaluation reward (for sweepers)."""
+    return train(cfg)["episode_reward"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""The parts of the Hydra training app: builders, update step, metrics, checkpoints."""

@@ -1,0 +1,195 @@
+"""Build the parts of a training run from its Hydra config.
+
+Each function turns one config group into TorchRL objects: the env
+(``cfg.env``), the policy (actor + ``cfg.exploration`` + ``cfg.safety``), the critic
+(``cfg.critic``), the loss and its target updater (``cfg.algo``), the optimisers,
+the collector and the replay buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.objectives import SoftUpdate, ValueEstimators
+
+from torchrl_safe_marl.envs import ParticleEnv, make_env
+from torchrl_safe_marl.envs.episode_sum import EpisodeSum
+from torchrl_safe_marl.modules import make_actor, make_critic, make_exploration
+from torchrl_safe_marl.objectives import MADDPGLoss
+
+# Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
+EPISODE_SUMS = {
+    "reward": "episode_reward",
+    ("info", "collisions"): "episode_collisions",
+    ("info", "distance"): "episode_distance",
+}
+
+
+@dataclass
+class Agents:
+    """What the networks need to know of the env's group of agents."""
+
+    group: str
+    n_agents: int
+    observation_dim: int
+    action_dim: int
+    has_position: bool
+
+
+def base_env(env: EnvBase) -> ParticleEnv:
+    """The :class:`ParticleEnv` under a stack of transforms."""
+    return env.base_env if isinstance(env, TransformedEnv) else env
+
+
+def build_env(cfg: DictConfig, seed: int, num_envs: int | None = None) -> TransformedEnv:
+    """The env of ``cfg.env`` with the transforms the run needs.
+
+    ``InitTracker`` marks episode starts (OU noise and parameter noise reset on it);
+    ``EpisodeSum`` accumulates each agent's reward, collisions and distance over the
+    episode, and ``StepCounter`` its length, for logging.
+    """
+    overrides = {"seed": seed, "device": cfg.device}
+    if num_envs is not None:
+        overrides["num_envs"] = num_envs
+    env = make_env(OmegaConf.to_container(cfg.env, resolve=True), **overrides)
+    group = agents_of(env).group
+    sources = [(group, *((key,) if isinstance(key, str) else key)) for key in EPISODE_SUMS]
+    totals = [(group, total) for total in EPISODE_SUMS.values()]
+    return TransformedEnv(
+        env,
+        Compose(
+            InitTracker(),
+            StepCounter(),
+            EpisodeSum(in_keys=sources, out_keys=totals, reset_keys=["_reset"] * len(sources)),
+        ),
+    )
+
+
+def agents_of(env: EnvBase) -> Agents:
+    """The single agent group of ``env`` and its sizes."""
+    groups = list(base_env(env).group_map)
+    if len(groups) != 1:
+        raise ValueError(
+            f"training needs one group of agents, the env has {groups}; set env.group_map=all_in_one"
+        )
+    group = groups[0]
+    observation = env.observation_spec[group, "observation"]
+    action = env.full_action_spec[group, "action"]
+    return Agents(
+        group=group,
+        n_agents=observation.shape[-2],
+        observation_dim=observation.shape[-1],
+        action_dim=action.shape[-1],
+        has_position=(group, "position") in env.observation_spec.keys(True),
+    )
+
+
+def build_actor(cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
+    """Deterministic actors μ_i(o_i) (layer-norm ones for parameter noise)."""
+    agents = agents_of(env)
+    return make_actor(
+        agents.observation_dim,
+        agents.action_dim,
+        agents.n_agents,
+        group=agents.group,
+        share_params=cfg.algo.share_params,
+        num_cells=list(cfg.algo.num_cells),
+        layer_norm=cfg.exploration.kind == "param_noise",
+        action_spec=env.full_action_spec[agents.group, "action"],
+        write_preactivation=cfg.algo.policy_reg_coef > 0,
+        device=cfg.device,
+    )
+
+
+def build_exploration(cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase):
+    """The exploration module of ``cfg.exploration``, placed after the actor."""
+    agents = agents_of(env)
+    params = {key: value for key, value in cfg.exploration.items() if key != "kind"}
+    return make_exploration(
+        cfg.exploration.kind,
+        actor,
+        env.full_action_spec[agents.group, "action"],
+        action_key=(agents.group, "action"),
+        **params,
+    )
+
+
+def build_policy(
+    actor: TensorDictModuleBase, exploration: TensorDictModuleBase
+) -> TensorDictSequential:
+    """The collection policy: actor, then exploration noise."""
+    return TensorDictSequential(actor, exploration)
+
+
+def build_critic(cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
+    """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""
+    agents = agents_of(env)
+    params = {key: value for key, value in cfg.critic.items() if key != "kind"}
+    params["num_cells"] = list(params["num_cells"])
+    return make_critic(
+        cfg.critic.kind,
+        agents.observation_dim,
+        agents.action_dim,
+        agents.n_agents,
+        group=agents.group,
+        device=cfg.device,
+        **params,
+    )
+
+
+def build_loss(
+    cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase, critic: TensorDictModuleBase
+) -> tuple[MADDPGLoss, SoftUpdate]:
+    """The MADDPG loss with a TD(0) value estimator, and its soft target updater."""
+    loss = MADDPGLoss(
+        actor,
+        critic,
+        group=agents_of(env).group,
+        others_actions=cfg.algo.others_actions,
+        policy_reg_coef=cfg.algo.policy_reg_coef,
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.algo.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.algo.tau)
+
+
+def build_optimizers(cfg: DictConfig, loss: MADDPGLoss) -> dict[str, torch.optim.Optimizer]:
+    """One Adam optimiser for the actors and one for the critics."""
+    return {
+        "actor": torch.optim.Adam(
+            loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor
+        ),
+        "critic": torch.optim.Adam(
+            loss.value_network_params.values(True, True), lr=cfg.algo.lr_critic
+        ),
+    }
+
+
+def build_collector(
+    cfg: DictConfig, env: EnvBase, policy: TensorDictModuleBase, frames_done: int
+) -> Collector:
+    """TorchRL collector over the batched env, for the frames still to collect."""
+    init_random = max(cfg.collector.init_random_frames - frames_done, 0)
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=cfg.collector.total_frames - frames_done,
+        init_random_frames=init_random or None,
+        auto_register_policy_transforms=False,
+    )
+
+
+def build_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
+    """Uniform replay over the last ``cfg.buffer.size`` frames."""
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
+        sampler=RandomSampler(),
+        batch_size=cfg.buffer.batch_size,
+    )

@@ -1,0 +1,75 @@
+"""Episode metrics from collected batches and evaluation rollouts.
+
+The env carries ``RewardSum`` totals (see :func:`~.builders.build_env`) and a
+``StepCounter``; at each step where an episode ends they hold that episode's sums.
+The reported measures follow seed 003: **episode reward** is the reward summed over
+agents and steps; **distance** is the scenario's per-step distance metric averaged
+over the episode's steps (navigation: Σ over landmarks of the nearest agent's
+distance); **collisions** is the number of (agent, step) pairs in collision, summed
+over the agents of the episode.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+
+
+def episode_summaries(
+    td: TensorDictBase, group: str, done_mask: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Per-episode measures at the steps ``done_mask`` where episodes end, each ``[E]``."""
+    nxt = td.get("next")
+    steps = nxt.get("step_count")[done_mask].squeeze(-1).float()  # [E]
+    reward = nxt.get((group, "episode_reward"))[done_mask]  # [E, N, 1]
+    collisions = nxt.get((group, "episode_collisions"))[done_mask]
+    distance = nxt.get((group, "episode_distance"))[done_mask]
+    return {
+        "episode_reward": reward.sum((-2, -1)),
+        "collisions": collisions.sum((-2, -1)),
+        "distance": distance.mean((-2, -1)) / steps,
+        "length": steps,
+    }
+
+
+def completed_episodes(batch: TensorDictBase, group: str) -> dict[str, torch.Tensor]:
+    """Measures of every episode that ends inside a collected batch."""
+    done = batch.get(("next", "done")).squeeze(-1)  # [B, T]
+    return episode_summaries(batch, group, done)
+
+
+def first_episodes(rollout: TensorDictBase, group: str) -> dict[str, torch.Tensor]:
+    """Measures of the first episode of every world of a ``[B, T]`` rollout."""
+    done = rollout.get(("next", "done")).squeeze(-1)  # [B, T]
+    first = done & (done.cumsum(-1) == 1)  # only the first end in each world
+    if not first.any(-1).all():
+        raise ValueError("the rollout is shorter than an episode: some worlds never finished")
+    return episode_summaries(rollout, group, first)
+
+
+def mean_of(summaries: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Means over episodes (empty when no episode ended)."""
+    if summaries["length"].numel() == 0:
+        return {}
+    return {name: value.float().mean().item() for name, value in summaries.items()}
+
+
+@torch.no_grad()
+def evaluation_rollout(
+    env: EnvBase, policy: TensorDictModuleBase, max_steps: int
+) -> TensorDictBase:
+    """One episode in every world of ``env`` with the deterministic policy, ``[B, T]``."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(max_steps, policy, break_when_any_done=False, auto_cast_to_device=True)
+
+
+def evaluate(
+    env: EnvBase, policy: TensorDictModuleBase, group: str, max_steps: int
+) -> dict[str, float]:
+    """Mean measures of one deterministic episode per world."""
+    summaries = first_episodes(evaluation_rollout(env, policy, max_steps), group)
+    stats = mean_of(summaries)
+    stats["episode_reward_std"] = summaries["episode_reward"].std().item()
+    return stats

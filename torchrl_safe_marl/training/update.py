@@ -1,0 +1,39 @@
+"""One gradient step of the actors and critics."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+
+def gradient_step(
+    loss: LossModule,
+    optimizers: dict[str, torch.optim.Optimizer],
+    target_updater: SoftUpdate,
+    batch: TensorDictBase,
+    max_grad_norm: float | None,
+) -> dict[str, float]:
+    """Minimise ``loss_actor + loss_value`` on ``batch``, then soft-update the targets.
+
+    The actor loss reads the critic through detached parameters, so each loss only
+    reaches its own networks; both are clipped to ``max_grad_norm`` separately.
+    """
+    losses = loss(batch)
+    for optimizer in optimizers.values():
+        optimizer.zero_grad(set_to_none=True)
+    (losses["loss_actor"] + losses["loss_value"]).backward()
+    grad_norms = {}
+    for name, optimizer in optimizers.items():
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        if max_grad_norm is not None:
+            grad_norms[f"grad_norm_{name}"] = torch.nn.utils.clip_grad_norm_(
+                params, max_grad_norm
+            ).item()
+        optimizer.step()
+    target_updater.step()
+    return {
+        "loss_actor": losses["loss_actor"].item(),
+        "loss_value": losses["loss_value"].item(),
+        **grad_norms,
+    }
