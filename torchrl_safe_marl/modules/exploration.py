@@ -114,7 +114,7 @@ class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
         ... )
         >>> ou(td)["_ou_prev_noise"].shape
         torch.Size([4, 3, 2])
-        >>> float(ou.sigma)
+        >>> round(float(ou.sigma), 6)
         0.3
     """
 
@@ -329,7 +329,7 @@ class AdaptiveParamNoise(TensorDictModuleBase):
         self.frames_since_resample.add_(frames)
         is_init = None if self.is_init_key is None else tensordict.get(self.is_init_key, None)
         due = self.resample_interval is not None and (
-            self.frames_since_resample.item() > self.resample_interval
+            self.frames_since_resample.item() >= self.resample_interval
         )
         if due or (is_init is not None and bool(is_init.any())):
             self.resample()
