@@ -6,7 +6,8 @@ The reported measures follow seed 003: **episode reward** is the reward summed o
 agents and steps; **distance** is the scenario's per-step distance metric averaged
 over the episode's steps (navigation: Σ over landmarks of the nearest agent's
 distance); **collisions** is the number of (agent, step) pairs in collision, summed
-over the agents of the episode.
+over the agents of the episode; **success** is the scenario's success flag at the
+episode's last step, averaged over agents.
 """
 
 from __future__ import annotations
@@ -26,10 +27,12 @@ def episode_summaries(
     reward = nxt.get((group, "episode_reward"))[done_mask]  # [E, N, 1]
     collisions = nxt.get((group, "episode_collisions"))[done_mask]
     distance = nxt.get((group, "episode_distance"))[done_mask]
+    success = nxt.get((group, "info", "success"))[done_mask]  # at the episode's last step
     return {
         "episode_reward": reward.sum((-2, -1)),
         "collisions": collisions.sum((-2, -1)),
         "distance": distance.mean((-2, -1)) / steps,
+        "success": success.mean((-2, -1)),
         "length": steps,
     }
 

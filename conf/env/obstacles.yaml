@@ -1,0 +1,9 @@
+# Cooperative navigation among M static obstacles (seed 001, task 2).
+defaults:
+  - navigation
+  - _self_
+scenario: obstacles
+n_obstacles: 2             # static obstacles
+obstacle_size: 0.2         # obstacle radius
+obstacle_penalty: 1.0      # reward penalty per obstacle contact
+n_obstacle_neighbors: 2    # nearest obstacles with a collision constraint

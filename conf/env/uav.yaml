@@ -1,0 +1,19 @@
+# 3-D multi-UAV target navigation (seed 000): action {pitch, yaw}, constant thrust.
+scenario: uav
+num_envs: 50
+max_steps: 25
+action_format: force       # the UAV's own {pitch, yaw} action
+group_map: teams
+n_agents: 3
+n_obstacles: 0
+obstacle_size: 0.2
+uav_size: 0.1
+accel: 2.0                 # thrust
+max_speed: 1.0
+reward: table              # table: the seed's angle/distance/collision table | shaped: -distance
+collision_penalty: 10.0
+ground: true               # floor at z = 0 (and a floor constraint)
+n_agent_neighbors: 2
+n_obstacle_neighbors: 0
+constraint_margin: 0.0
+capture_radius: 0.1        # distance counted as reaching the target

@@ -1,0 +1,161 @@
+"""Evaluate a checkpoint: ``python -m torchrl_safe_marl.evaluate checkpoint=PATH``.
+
+Runs ``episodes`` deterministic episodes (one per parallel world), prints a table of
+the metrics beside a uniformly random policy (and, on ``navigation``, the scripted
+reference controller), and saves trajectory plots (PNG) and optionally a GIF.
+
+Options (``key=value``): ``checkpoint`` (a checkpoint file or run directory),
+``episodes`` (100), ``plots`` (trajectory plots to save, 4), ``gif`` (false),
+``out`` (output directory, default ``<run_dir>/evaluation``), ``seed`` (12345).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from torchrl_safe_marl.envs.rendering import render_frame
+from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes, mean_of
+from torchrl_safe_marl.training.plots import plot_trajectories
+
+DEFAULTS = {
+    "checkpoint": None,
+    "episodes": 100,
+    "plots": 4,
+    "gif": False,
+    "out": None,
+    "seed": 12345,
+}
+
+
+def parse_options(argv: list[str]) -> DictConfig:
+    """``key=value`` options over :data:`DEFAULTS`; unknown keys are an error naming them."""
+    options = OmegaConf.from_dotlist(argv)
+    unknown = sorted(set(options) - set(DEFAULTS))
+    if unknown:
+        raise SystemExit(f"unknown option(s) {unknown}; options are {sorted(DEFAULTS)}")
+    options = OmegaConf.merge(DEFAULTS, options)
+    if options.checkpoint is None:
+        raise SystemExit("give the checkpoint to evaluate: checkpoint=PATH")
+    return options
+
+
+def random_policy(env: EnvBase):
+    spec = env.full_action_spec
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        return td.update(spec.rand())
+
+    return act
+
+
+def save_gif(rollout: TensorDictBase, env: EnvBase, group: str, path: Path) -> Path:
+    """Animation of the first world's first episode (needs imageio, ``pip install .[gif]``)."""
+    import imageio.v2 as imageio
+
+    world = builders.base_env(env).simulator.world
+    scenario = builders.base_env(env).scenario
+    done = rollout["next", "done"][0].squeeze(-1)
+    length = int(done.nonzero()[0]) + 1
+    agents = rollout["next", group, "position"][0, :length].numpy()  # [T, N, D]
+    entities = rollout["entity_position"][0, 0].numpy()  # [M, D]
+    extent = (
+        max(
+            float(np.abs(agents[..., :2]).max()), float(np.abs(entities[:, :2]).max(initial=0)), 1.0
+        )
+        * 1.15
+    )
+    colors = scenario.entity_colors(world)
+    frames = [
+        render_frame(
+            np.concatenate([step, entities]),
+            world.entities.size,
+            colors,
+            world.n_agents,
+            360,
+            extent,
+        )
+        for step in agents
+    ]
+    imageio.mimsave(path, frames, duration=0.1)
+    return path
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
+    options = parse_options(sys.argv[1:] if argv is None else argv)
+    state = load_checkpoint(options.checkpoint)
+    cfg = OmegaConf.create(state["config"])
+    out = Path(options.out or Path(cfg.run_dir) / "evaluation")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(options.seed)
+    env = builders.build_env(cfg, seed=options.seed, num_envs=options.episodes)
+    group = builders.agents_of(env).group
+    actor = builders.build_actor(cfg, env)
+    policy = builders.build_policy(actor, builders.build_exploration(cfg, env, actor))
+    policy.load_state_dict(state["policy"])
+    max_steps = cfg.env.max_steps
+
+    policies = {"checkpoint": actor, "random": random_policy(env)}
+    if cfg.env.scenario == "navigation":
+        policies["scripted"] = NavigationController(
+            cfg.env.get("n_landmarks") or cfg.env.n_agents, group=group
+        )
+    results, rollouts = {}, {}
+    for name, candidate in policies.items():
+        env.set_seed(options.seed)
+        rollouts[name] = evaluation_rollout(env, candidate, max_steps)
+        summaries = first_episodes(rollouts[name], group)
+        results[name] = {
+            **mean_of(summaries),
+            "episode_reward_std": summaries["episode_reward"].std().item(),
+        }
+
+    metrics = [
+        "episode_reward",
+        "episode_reward_std",
+        "collisions",
+        "distance",
+        "success",
+        "length",
+    ]
+    print(
+        f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
+        f"({state['counters']['frames']} frames)\n"
+    )
+    print("| policy | " + " | ".join(metrics) + " |")
+    print("|---" * (len(metrics) + 1) + "|")
+    for name, values in results.items():
+        print(f"| {name} | " + " | ".join(f"{values[m]:.2f}" for m in metrics) + " |")
+
+    rollout = rollouts["checkpoint"]
+    base = builders.base_env(env)
+    radii = base.simulator.world.entities.size
+    rewards = rollout["next", group, "reward"].sum((-2, -1))  # [B, T]
+    done = rollout["next", "done"].squeeze(-1)
+    for index in range(min(options.plots, options.episodes)):
+        length = int(done[index].nonzero()[0]) + 1
+        path = plot_trajectories(
+            rollout["next", group, "position"][index, :length].numpy(),
+            rollout["entity_position"][index, 0].numpy(),
+            out / f"trajectory_{index}.png",
+            agent_radius=float(radii[0]),
+            entity_radii=radii[base.n_agents :],
+            title=f"{cfg.env.scenario}, episode reward {rewards[index, :length].sum():.1f}",
+        )
+        print(f"trajectory plot: {path}")
+    if options.gif:
+        print(f"animation:       {save_gif(rollout, env, group, out / 'episode_0.gif')}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
