@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.modules import (
     AdaptiveParamNoise,
+    GaussianNoise,
     OrnsteinUhlenbeckNoise,
     make_actor,
     make_exploration,
@@ -90,6 +91,30 @@ def test_gaussian_sigma_anneals_linearly_with_frames(actor, spec):
     torch.testing.assert_close(noise.sigma, torch.tensor(0.4))
     noise.step(1000)
     torch.testing.assert_close(noise.sigma, torch.tensor(0.1))
+
+
+def test_gaussian_step_matches_torchrl_frame_by_frame_annealing(spec):
+    from torchrl.modules import AdditiveGaussianModule
+
+    kwargs = {"sigma_init": 0.5, "sigma_end": 0.1, "annealing_num_steps": 1000}
+    noise = GaussianNoise(spec, **kwargs)
+    reference = AdditiveGaussianModule(spec, action_key=ACTION, **kwargs)
+    for frames in (1, 137, 400):
+        noise.step(frames)
+        reference.step(frames)
+        torch.testing.assert_close(noise.sigma, reference.sigma)
+
+
+def test_ou_step_matches_torchrl_frame_by_frame_annealing(spec):
+    from torchrl.modules import OrnsteinUhlenbeckProcessModule
+
+    kwargs = {"eps_init": 1.0, "eps_end": 0.1, "annealing_num_steps": 1000}
+    noise = OrnsteinUhlenbeckNoise(spec, **kwargs)
+    reference = OrnsteinUhlenbeckProcessModule(spec, action_key=ACTION, **kwargs)
+    for frames in (1, 137, 2000):
+        noise.step(frames)
+        reference.step(frames)
+        torch.testing.assert_close(noise.eps, reference.eps)
 
 
 def test_ou_resets_only_the_envs_whose_is_init_is_set(spec):

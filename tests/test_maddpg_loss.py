@@ -186,6 +186,63 @@ def test_actor_gradient_follows_other_agents_current_policy_in_policy_mode():
     assert not torch.allclose(changed_grad[0], grad[0])
 
 
+def test_loss_accepts_plain_torchrl_multiagent_mlp_modules():
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MultiAgentMLP
+
+    torch.manual_seed(0)
+    actor = TensorDictModule(
+        MultiAgentMLP(N_OBS, N_ACT, N_AGENTS, centralized=False, share_params=False),
+        in_keys=[("agents", "observation")],
+        out_keys=[ACTION],
+    )
+    critic = TensorDictModule(
+        MultiAgentMLP(N_OBS + N_ACT, 1, N_AGENTS, centralized=True, share_params=False),
+        in_keys=[("agents", "observation"), ACTION],
+        out_keys=[VALUE],
+    )
+    loss = _loss(actor, critic)
+    data = _batch()
+    policy_action = actor(data.clone()).get(ACTION)
+    expected = []
+    for agent in range(N_AGENTS):
+        joint = data.clone()
+        joint[ACTION][:, agent] = policy_action[:, agent]
+        expected.append(critic(joint).get(VALUE)[:, agent])
+    out = loss(data)
+    torch.testing.assert_close(out["loss_actor"], -torch.stack(expected, 1).mean())
+    assert torch.isfinite(out["loss_value"])
+
+
+def test_knn_critic_loss_handles_fifty_agents():
+    n_agents = 50
+    torch.manual_seed(0)
+    actor = make_actor(N_OBS, N_ACT, n_agents, share_params=True)
+    critic = make_critic("knn", N_OBS, N_ACT, n_agents, k=4)
+    data = TensorDict(
+        {
+            "agents": {
+                "observation": torch.randn(16, n_agents, N_OBS),
+                "action": torch.rand(16, n_agents, N_ACT) * 2 - 1,
+                "position": torch.randn(16, n_agents, 2),
+            },
+            "next": {
+                "agents": {
+                    "observation": torch.randn(16, n_agents, N_OBS),
+                    "position": torch.randn(16, n_agents, 2),
+                    "reward": torch.randn(16, n_agents, 1),
+                },
+                "done": torch.zeros(16, 1, dtype=torch.bool),
+                "terminated": torch.zeros(16, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[16],
+    )
+    out = _loss(actor, critic)(data)
+    (out["loss_actor"] + out["loss_value"]).backward()
+    assert all(torch.isfinite(value) for value in out.values())
+
+
 @pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
 def test_own_action_and_joint_substitution_give_the_same_loss_and_gradients(kind):
     actor, critic = _networks(kind)

@@ -11,6 +11,7 @@ from torchrl_safe_marl.modules.critics import (
 from torchrl_safe_marl.modules.exploration import (
     EXPLORATION_KINDS,
     AdaptiveParamNoise,
+    GaussianNoise,
     NoExploration,
     OrnsteinUhlenbeckNoise,
     make_exploration,
@@ -21,6 +22,7 @@ __all__ = [
     "EXPLORATION_KINDS",
     "AdaptiveParamNoise",
     "CentralizedCritic",
+    "GaussianNoise",
     "IndependentCritic",
     "KNNCritic",
     "NoExploration",

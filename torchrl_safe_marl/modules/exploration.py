@@ -8,7 +8,8 @@ default during collection) and is a no-op under
 lives in buffers, so ``state_dict()`` checkpoints it; annealing goes through
 ``step(frames)``; the current noise scale is exposed as ``sigma`` for logging.
 
-- ``"gaussian"``: TorchRL's :class:`~torchrl.modules.AdditiveGaussianModule`,
+- ``"gaussian"``: :class:`GaussianNoise`, TorchRL's
+  :class:`~torchrl.modules.AdditiveGaussianModule`,
   :math:`a = \mathrm{clip}(\mu(o) + \sigma_t \epsilon)`, with σ annealed
   linearly from ``sigma_init`` to ``sigma_end`` over ``annealing_num_steps`` frames.
 - ``"ou"``: :class:`OrnsteinUhlenbeckNoise`, TorchRL's
@@ -34,6 +35,7 @@ from torchrl.modules.models.multiagent import MultiAgentNetBase
 __all__ = [
     "AdaptiveParamNoise",
     "EXPLORATION_KINDS",
+    "GaussianNoise",
     "NoExploration",
     "OrnsteinUhlenbeckNoise",
     "make_exploration",
@@ -48,6 +50,71 @@ _NORM_LAYERS = (
 
 def _exploring() -> bool:
     return exploration_type() in (ExplorationType.RANDOM, None)
+
+
+def _anneal_(value: torch.Tensor, init: torch.Tensor, end: torch.Tensor, num_steps: int, frames):
+    """``frames`` linear annealing steps from ``init`` towards ``end`` at once, in place."""
+    value.copy_(torch.maximum(end, value - frames * (init - end) / num_steps))
+
+
+class GaussianNoise(AdditiveGaussianModule):
+    r"""Additive Gaussian action noise with a linearly annealed σ.
+
+    .. math::
+        a = \mathrm{clip}(\mu(o) + \sigma_t \epsilon), \qquad \epsilon \sim \mathcal{N}(0, I),
+        \qquad \sigma_t = \max(\sigma_\mathrm{end}, \sigma_\mathrm{init}
+        - t (\sigma_\mathrm{init} - \sigma_\mathrm{end}) / T),
+
+    with ``t`` the frames passed to :meth:`step` and ``T = annealing_num_steps``.
+    This is TorchRL's :class:`~torchrl.modules.AdditiveGaussianModule`, whose
+    ``step(frames)`` takes one Python iteration per frame; here it is one update.
+
+    Args:
+        spec (TensorSpec): the action spec, used to clip the noisy action.
+
+    Keyword Args:
+        sigma_init (float): initial σ. Defaults to ``0.1``.
+        sigma_end (float): final σ. Defaults to ``sigma_init``.
+        annealing_num_steps (int): frames over which σ is annealed. Defaults to ``1000``.
+        action_key (NestedKey): the action. Defaults to ``("agents", "action")``.
+        device (torch.device, optional): where the buffers live.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> noise = GaussianNoise(
+        ...     Bounded(-1.0, 1.0, shape=(3, 2)), sigma_init=0.5, sigma_end=0.1, annealing_num_steps=100
+        ... )
+        >>> noise.step(50)
+        >>> round(float(noise.sigma), 6)
+        0.3
+    """
+
+    def __init__(
+        self,
+        spec: TensorSpec,
+        *,
+        sigma_init: float = 0.1,
+        sigma_end: float | None = None,
+        annealing_num_steps: int = 1000,
+        action_key: NestedKey = ("agents", "action"),
+        device: torch.device | None = None,
+    ) -> None:
+        super().__init__(
+            spec,
+            sigma_init=float(sigma_init),
+            sigma_end=float(sigma_init if sigma_end is None else sigma_end),
+            annealing_num_steps=annealing_num_steps,
+            action_key=action_key,
+            device=device,
+        )
+
+    def step(self, frames: int = 1) -> None:
+        """Anneals σ by ``frames`` steps.
+
+        Args:
+            frames (int): number of frames since the last call. Defaults to ``1``.
+        """
+        _anneal_(self.sigma, self.sigma_init, self.sigma_end, self.annealing_num_steps, frames)
 
 
 class NoExploration(TensorDictModuleBase):
@@ -151,6 +218,19 @@ class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
     def sigma(self) -> torch.Tensor:
         """The current diffusion scale ε·σ."""
         return self.eps * self.ou.sigma
+
+    def step(self, frames: int = 1) -> None:
+        """Anneals ε by ``frames`` steps (one update, where TorchRL's loops over frames).
+
+        Args:
+            frames (int): number of frames since the last call. Defaults to ``1``.
+        """
+        if self.annealing_num_steps <= 0:
+            raise ValueError(
+                f"{type(self).__name__}.step() needs annealing_num_steps > 0, "
+                f"got {self.annealing_num_steps}."
+            )
+        _anneal_(self.eps, self.eps_init, self.eps_end, self.annealing_num_steps, frames)
 
 
 class AdaptiveParamNoise(TensorDictModuleBase):
@@ -338,10 +418,7 @@ class AdaptiveParamNoise(TensorDictModuleBase):
 
 
 def _gaussian(spec, *, actor=None, action_key, is_init_key=None, **kwargs):
-    kwargs.setdefault("sigma_init", 0.1)
-    kwargs.setdefault("sigma_end", kwargs["sigma_init"])
-    kwargs["sigma_init"] = float(kwargs["sigma_init"])
-    return AdditiveGaussianModule(spec, action_key=action_key, **kwargs)
+    return GaussianNoise(spec, action_key=action_key, **kwargs)
 
 
 def _ou(spec, *, actor=None, action_key, is_init_key="is_init", **kwargs):
