@@ -19,9 +19,9 @@ ACTOR_WEIGHT = ("module", "0", "module", "params", "0", "weight")  # [N, hidden,
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def single_thread():
-    """Small networks train an order of magnitude faster on one intra-op thread."""
+    """Small networks run an order of magnitude faster on one intra-op thread."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -316,7 +316,7 @@ def test_soft_update_moves_target_parameters_towards_online_parameters():
 
 
 @pytest.mark.parametrize("kind", ["centralized", "independent", "knn"])
-def test_value_loss_decreases_over_gradient_steps_on_a_fixed_batch(kind, single_thread):
+def test_value_loss_decreases_over_gradient_steps_on_a_fixed_batch(kind):
     actor, critic = _networks(kind)
     loss = _loss(actor, critic)
     updater = SoftUpdate(loss, tau=0.01)
