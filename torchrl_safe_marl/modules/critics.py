@@ -21,8 +21,9 @@ All critics share one tensordict interface, which is what
       Q_i(x, a_1, \ldots, a_{i-1}, \tilde a_i, a_{i+1}, \ldots, a_N),
 
   the quantity of the MADDPG policy gradient (Lowe et al. 2017, eq. 6) with
-  :math:`\tilde a_i = \mu_i(o_i)`. Each critic computes it in a single pass over
-  ``N`` agents instead of ``N`` passes over the ``N x N`` substituted joint actions.
+  :math:`\tilde a_i = \mu_i(o_i)`. Each critic evaluates it on ``N`` rows, one
+  per agent, where the generic form (``N`` substituted joint actions, each
+  evaluated for every agent) takes ``N x N``.
 """
 
 from __future__ import annotations
@@ -436,7 +437,7 @@ def make_critic(
     n_agent_actions: int,
     n_agents: int,
     **kwargs,
-) -> _MultiAgentCritic:
+) -> TensorDictModuleBase:
     """Builds a critic by name.
 
     Args:
