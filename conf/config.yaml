@@ -13,6 +13,7 @@ defaults:
 
 seed: 0                      # seeds torch, the envs and the replay buffer sampling
 device: cpu                  # where the networks and the update run
+torch_threads: 1             # intra-op threads; small MLPs run fastest on one
 
 collector:
   frames_per_batch: 1000     # env frames (worlds × steps) collected between training rounds

@@ -27,6 +27,7 @@ from torchrl_safe_marl.training.update import gradient_step
 def train(cfg: DictConfig) -> dict[str, float]:
     """Run one training job; returns the final evaluation metrics."""
     validate(cfg)
+    torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     run_dir = Path(cfg.run_dir)
@@ -50,6 +51,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     buffer = builders.build_replay_buffer(cfg)
     collector = builders.build_collector(cfg, env, policy, counters["frames"])
     checkpoint_dir = run_dir / "checkpoints"
+    stored_keys = builders.replay_keys(env)
 
     def checkpoint() -> Path:
         return save_checkpoint(
@@ -79,7 +81,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     for batch in collector:
         frames = batch.numel()
         counters["frames"] += frames
-        buffer.extend(batch.reshape(-1))
+        buffer.extend(batch.select(*stored_keys).reshape(-1))
         exploration.step(frames)
         train_stats = {}
         if (

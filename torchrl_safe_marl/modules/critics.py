@@ -117,11 +117,15 @@ class CentralizedCritic(_MultiAgentCritic):
     r"""The MADDPG critic: :math:`Q_i(x, a_1, \ldots, a_N)` with :math:`x = (o_1, \ldots, o_N)`.
 
     Agent ``i``'s critic is an MLP on the concatenation of every agent's
-    observation and action (Lowe et al. 2017, §4.1). It has the parameters and
-    outputs of ``MultiAgentMLP(centralized=True)``; it is evaluated as a
+    observation and action (Lowe et al. 2017, §4.1), ordered ego-first:
+    ``(o_i, a_i)`` and then the other agents' pairs in index order. It has the
+    parameters of ``MultiAgentMLP(centralized=True)``; it is evaluated as a
     ``MultiAgentMLP(centralized=False)`` on an input whose row ``i`` is the joint
     vector seen by :math:`Q_i`, which lets row ``i`` carry agent ``i``'s own
     action from ``own_action_key`` (see the module docstring) at no extra cost.
+    With separate parameters the ordering is only a fixed relabelling of each
+    critic's inputs; with ``share_params=True`` it is what lets one network serve
+    every agent of a homogeneous team, each seeing the world from its own seat.
 
     Args:
         n_agent_inputs (int): observation size ``O`` of one agent.
@@ -130,9 +134,8 @@ class CentralizedCritic(_MultiAgentCritic):
 
     Keyword Args:
         group (str): the agent group of the keys. Defaults to ``"agents"``.
-        share_params (bool): one critic for all agents. It then sees no agent
-            identity, so all :math:`Q_i` are equal unless their joint inputs
-            differ; fine with a shared reward. Defaults to ``False``.
+        share_params (bool): one critic for all agents, fed ego-first inputs
+            (for homogeneous agents). Defaults to ``False``.
         num_cells (int or sequence of int): hidden sizes. Defaults to ``(64, 64)``.
         activation_class (type): hidden activation. Defaults to :class:`~torch.nn.ReLU`.
         observation_key, action_key, own_action_key, value_key (str): leaf names of
@@ -188,18 +191,26 @@ class CentralizedCritic(_MultiAgentCritic):
             activation_class=activation_class,
             device=device,
         )
+        # Ego-first input order: Q_i sees (o_i, a_i) first, then the others in index order.
+        self.ego_order = torch.tensor(
+            [[i, *(j for j in range(n_agents) if j != i)] for i in range(n_agents)]
+        )
 
     def _value(self, tensordict, observation, action, own_action):
         n_agents = action.shape[-2]
+        order = self.ego_order.to(action.device)  # [N, N]: row i lists i first, then the others
         if own_action is None:
-            joint = torch.cat([observation, action], -1).flatten(-2)  # [*, N (O + A)]
-            rows = joint.unsqueeze(-2).expand(*joint.shape[:-1], n_agents, joint.shape[-1])
+            pairs = torch.cat([observation, action], -1)  # [*, N, O + A]
+            rows = pairs[..., order, :].flatten(-2)  # [*, N, N (O + A)]
         else:
             # row i: the joint action with agent i's own action in slot i
             own_slot = torch.eye(n_agents, dtype=torch.bool, device=action.device).unsqueeze(-1)
             actions = torch.where(own_slot, own_action.unsqueeze(-3), action.unsqueeze(-3))
             observations = observation.unsqueeze(-3).expand(*actions.shape[:-1], -1)
-            rows = torch.cat([observations, actions], -1).flatten(-2)  # [*, N, N (O + A)]
+            pairs = torch.cat([observations, actions], -1)  # [*, N, N, O + A]
+            index = order.reshape(*(1,) * (pairs.ndim - 3), n_agents, n_agents, 1)
+            rows = torch.take_along_dim(pairs, index, dim=-2)
+            rows = rows.flatten(-2)  # [*, N, N (O + A)]
         return self.net(rows)  # [*, N, 1]
 
 

@@ -186,6 +186,23 @@ def build_collector(
     )
 
 
+def replay_keys(env: EnvBase) -> list:
+    """The entries of a transition that the loss reads; the rest is not stored.
+
+    Constraint jacobians, metrics and exploration state make up most of a collected
+    frame and are not needed for the update, so the buffer holds only these.
+    """
+    agents = agents_of(env)
+    group = agents.group
+    step = [(group, "observation"), (group, "action")]
+    if agents.has_position:
+        step.append((group, "position"))
+    nxt = [("next", key) for key in step if key[1] != "action"]
+    nxt += [("next", group, key) for key in ("reward", "done", "terminated")]
+    nxt += [("next", "done"), ("next", "terminated")]
+    return step + nxt
+
+
 def build_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
     """Uniform replay over the last ``cfg.buffer.size`` frames."""
     return TensorDictReplayBuffer(

@@ -1,0 +1,147 @@
+"""The Hydra training app: config composition, errors, a tiny run, resume, evaluation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, open_dict
+
+from torchrl_safe_marl import evaluate, report
+from torchrl_safe_marl.train import train
+from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.config import ConfigError
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+TINY = [
+    "collector.total_frames=400",
+    "collector.frames_per_batch=100",
+    "collector.init_random_frames=200",
+    "env.num_envs=4",
+    "buffer.batch_size=32",
+    "buffer.size=1000",
+    "train.updates_per_batch=2",
+    "eval.interval_frames=200",
+    "eval.episodes=4",
+    "checkpoint.interval_frames=200",
+    "progress_bar=false",
+]
+
+
+def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    with open_dict(cfg):
+        cfg.run_dir = str(run_dir or "unused")
+    return cfg
+
+
+def _group_options(group: str) -> list[str]:
+    return sorted(path.stem for path in (CONF / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("env", _group_options("env"))
+@pytest.mark.parametrize("exploration", _group_options("exploration"))
+def test_every_env_and_exploration_config_composes(env: str, exploration: str) -> None:
+    cfg = _compose([f"env={env}", f"exploration={exploration}"])
+    assert cfg.env.scenario and cfg.exploration.kind
+
+
+@pytest.mark.parametrize("critic", _group_options("critic"))
+@pytest.mark.parametrize("algo", _group_options("algo"))
+def test_every_algo_and_critic_config_composes(algo: str, critic: str) -> None:
+    cfg = _compose([f"algo={algo}", f"critic={critic}"])
+    assert cfg.algo.name == algo and cfg.critic.kind == critic
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["critic=knn", "critic.k=3", "env.n_agents=3"], "critic.k=3"),
+        (["algo=iddpg"], "critic=independent"),
+        (["env.scenario=spread"], "env.scenario='spread'"),
+        (["collector.frames_per_batch=1001"], "collector.frames_per_batch"),
+        (["algo.gamma=1.5"], "algo.gamma"),
+        (["exploration.kind=boltzmann"], "exploration.kind='boltzmann'"),
+    ],
+)
+def test_bad_config_fails_early_naming_the_key(
+    overrides: list[str], message: str, tmp_path: Path
+) -> None:
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        train(_compose([*TINY, *overrides], tmp_path))
+
+
+def test_unknown_scenario_parameter_fails_naming_it(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="n_agent_radius"):
+        train(_compose([*TINY, "+env.n_agent_radius=3"], tmp_path))
+
+
+def test_tiny_run_writes_logs_and_checkpoints(tmp_path: Path) -> None:
+    stats = train(_compose(TINY, tmp_path))
+    assert set(stats) >= {"episode_reward", "collisions", "distance"}
+    assert torch.isfinite(torch.tensor(stats["episode_reward"]))
+    checkpoints = sorted((tmp_path / "checkpoints").glob("checkpoint_*.pt"))
+    assert [path.name for path in checkpoints] == [
+        "checkpoint_000000200.pt",
+        "checkpoint_000000400.pt",
+    ]
+    assert list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert state["counters"] == {"frames": 400, "updates": 6}  # rounds at 200, 300, 400 frames
+
+
+def test_resume_continues_counters_and_keeps_earlier_checkpoints(tmp_path: Path) -> None:
+    first = tmp_path / "first"
+    train(_compose(TINY, first))
+    second = tmp_path / "second"
+    overrides = [*TINY, "collector.total_frames=600", f"resume={first / 'checkpoints' / 'last.pt'}"]
+    train(_compose(overrides, second))
+    state = load_checkpoint(second / "checkpoints" / "last.pt")
+    assert state["counters"]["frames"] == 600
+    assert state["counters"]["updates"] == 6 + 4
+    assert (first / "checkpoints" / "checkpoint_000000400.pt").is_file()
+
+
+def test_resume_from_a_missing_checkpoint_names_the_path(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nowhere.pt"):
+        train(_compose([*TINY, f"resume={tmp_path / 'nowhere.pt'}"], tmp_path))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["exploration=ou", "critic=knn"],
+        ["exploration=param_noise"],
+        ["algo=iddpg", "critic=independent"],
+    ],
+)
+def test_other_components_train_end_to_end(overrides: list[str], tmp_path: Path) -> None:
+    stats = train(_compose([*TINY, *overrides], tmp_path))
+    assert torch.isfinite(torch.tensor(stats["episode_reward"]))
+
+
+def test_evaluate_prints_metrics_and_saves_trajectory_plots(tmp_path: Path, capsys) -> None:
+    train(_compose(TINY, tmp_path))
+    results = evaluate.main(
+        [f"checkpoint={tmp_path}", "episodes=3", "plots=2", f"out={tmp_path / 'eval'}"]
+    )
+    assert set(results) == {"checkpoint", "random", "scripted"}
+    assert sorted(p.name for p in (tmp_path / "eval").glob("*.png")) == [
+        "trajectory_0.png",
+        "trajectory_1.png",
+    ]
+    assert "| checkpoint |" in capsys.readouterr().out
+
+
+def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        run_dir = tmp_path / f"{seed}_seed={seed}"
+        train(_compose([*TINY, f"seed={seed}"], run_dir))
+        (run_dir / ".hydra").mkdir()
+        (run_dir / ".hydra" / "overrides.yaml").write_text(f"- seed={seed}\n- critic=centralized\n")
+    table = report.main([str(tmp_path)])
+    assert "| critic=centralized | 2 |" in table
+    assert (tmp_path / "eval_episode_reward.png").is_file()

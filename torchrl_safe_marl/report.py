@@ -1,0 +1,132 @@
+"""Summarise a sweep: ``python -m torchrl_safe_marl.report <multirun dir>``.
+
+Reads the TensorBoard event files of every run under the directory (each run is a
+folder holding ``.hydra/overrides.yaml`` and ``tensorboard/``), groups the runs by
+their overrides without ``seed``, and prints a markdown table of the final
+evaluation metrics (mean ± std over seeds per setting). Learning curves (mean with a
+±1 std band over seeds) are saved as PNG next to the table (``report.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from torchrl_safe_marl.training.plots import plot_learning_curves
+
+FINAL_METRICS = ("eval/episode_reward", "eval/distance", "eval/collisions")
+IGNORED_OVERRIDES = ("seed", "hydra.", "run_dir", "progress_bar")
+
+
+@dataclass
+class Run:
+    """One training run of a sweep."""
+
+    path: Path
+    setting: str
+    seed: int | None
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def read_scalars(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every scalar curve of a run as ``tag → (frames, values)``."""
+    curves: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
+    for events in sorted(run_dir.rglob("events.out.tfevents.*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        for tag in accumulator.Tags()["scalars"]:
+            for event in accumulator.Scalars(tag):
+                curves[tag][0].append(event.step)
+                curves[tag][1].append(event.value)
+    result = {}
+    for tag, (steps, values) in curves.items():
+        order = np.argsort(steps, kind="stable")
+        result[tag] = (np.asarray(steps)[order], np.asarray(values)[order])
+    return result
+
+
+def describe(overrides: list[str]) -> tuple[str, int | None]:
+    """The setting label (overrides without the seed) and the seed of a run."""
+    seed, kept = None, []
+    for override in overrides:
+        key, _, value = override.partition("=")
+        if key.lstrip("+") == "seed":
+            seed = int(value)
+        elif not key.lstrip("+").startswith(IGNORED_OVERRIDES):
+            kept.append(override)
+    return (" ".join(sorted(kept)) or "default"), seed
+
+
+def find_runs(sweep_dir: Path) -> list[Run]:
+    """Runs under ``sweep_dir`` that have TensorBoard logs."""
+    runs = []
+    for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
+        run_dir = overrides_file.parent.parent
+        if not (run_dir / "tensorboard").is_dir():
+            continue
+        setting, seed = describe(yaml.safe_load(overrides_file.read_text()) or [])
+        runs.append(Run(run_dir, setting, seed, read_scalars(run_dir)))
+    return runs
+
+
+def summary_table(runs: list[Run], metrics: tuple[str, ...] = FINAL_METRICS) -> str:
+    """Markdown table of the last logged value of each metric, mean ± std over seeds."""
+    by_setting: dict[str, list[Run]] = defaultdict(list)
+    for run in runs:
+        by_setting[run.setting].append(run)
+    header = ["setting", "seeds", *(f"final {m}" for m in metrics)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for setting, group in sorted(by_setting.items()):
+        cells = [setting, str(len(group))]
+        for metric in metrics:
+            finals = [run.scalars[metric][1][-1] for run in group if metric in run.scalars]
+            cells.append(f"{np.mean(finals):.2f} ± {np.std(finals):.2f}" if finals else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def save_curves(runs: list[Run], metric: str, path: Path) -> Path | None:
+    """Learning curves of ``metric`` per setting; ``None`` if no run logged it."""
+    curves: dict[str, list] = defaultdict(list)
+    for run in runs:
+        if metric in run.scalars:
+            curves[run.setting].append(run.scalars[metric])
+    if not curves:
+        return None
+    return plot_learning_curves(curves, path, ylabel=metric)
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(
+        description="Summarise a Hydra multirun of torchrl_safe_marl.train"
+    )
+    parser.add_argument("sweep_dir", type=Path, help="the multirun directory")
+    parser.add_argument("--out", type=Path, default=None, help="where to write report.md and plots")
+    args = parser.parse_args(argv)
+    if not args.sweep_dir.is_dir():
+        raise SystemExit(f"no such directory: {args.sweep_dir}")
+    runs = find_runs(args.sweep_dir)
+    if not runs:
+        raise SystemExit(f"no runs with TensorBoard logs under {args.sweep_dir}")
+    out = args.out or args.sweep_dir
+    out.mkdir(parents=True, exist_ok=True)
+    table = summary_table(runs)
+    lines = [f"# Sweep {args.sweep_dir}", "", table, ""]
+    for metric in FINAL_METRICS:
+        path = save_curves(runs, metric, out / f"{metric.replace('/', '_')}.png")
+        if path is not None:
+            lines.append(f"![{metric}]({path.name})")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    print(table)
+    print(f"\nreport: {out / 'report.md'}")
+    return table
+
+
+if __name__ == "__main__":
+    main()
