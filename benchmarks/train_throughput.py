@@ -1,0 +1,623 @@
+"""Training throughput: our MADDPG loop against TorchRL's multi-agent DDPG tutorial loop.
+
+Runs two training loops on cooperative navigation with 3 agents in the same
+process, interleaved round by round (the loop with less training time so far takes
+the next round, so outside load on a shared machine falls on both alike), each
+for a fixed wall-clock budget of training time (``--seconds``; evaluation pauses
+its clock):
+
+* **ours**: the parts of ``torchrl_safe_marl/training/builders.py`` built from the
+  Hydra config (``conf/config.yaml`` composed with ``hydra.compose``; batched
+  ``ParticleEnv`` with ``env.num_envs`` worlds, ``MADDPGLoss`` with the centralized
+  critic, Gaussian exploration) and ``training/update.py``'s ``gradient_step``;
+* **reference**: TorchRL's own parts as in its multi-agent DDPG tutorial
+  (``multiagent_competitive_ddpg``): mpe2 ``simple_spread_v4`` (one world, N=3,
+  continuous actions, 25 steps) in ``PettingZooWrapper``, a ``MultiAgentMLP`` actor
+  with ``TanhModule``, ``AdditiveGaussianModule``, a centralized ``MultiAgentMLP``
+  critic (``centralized=True, share_params=False``) on the concatenated
+  observation and action, ``DDPGLoss``, ``SoftUpdate``, two Adam optimisers, a
+  ``Collector`` and a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``.
+
+Both loops use the same skeleton (collect a batch → ``buffer.extend`` →
+``exploration.step`` → ``--updates-per-batch`` gradient steps on minibatches of
+``--batch-size`` → ``collector.update_policy_weights_()``), the same schedule,
+networks (2×64 ReLU MLPs), γ, τ, learning rates, gradient clipping, exploration σ
+schedule (all from ``conf/``) and random warm-up frames (none by default: training
+starts once the buffer holds a minibatch, as in the tutorial); the reference follows the
+tutorial in its update (one backward and clipping per loss) and its loss
+(``DDPGLoss`` with ``delay_value=True`` and no target actor; every agent's action
+recomputed by the current actors in the actor loss).
+
+Measured for each loop, as medians over its rounds: collection frames/s (time
+inside the collector only, rounds collected by the policy), gradient updates/s
+(time inside the update steps, minibatch sampling included) and overall frames/s
+(whole rounds with updates: collection + updates + the rest, at the schedule's
+update-to-data ratio); and the deterministic evaluation reward
+(reward summed over agents and steps, mean over ``--eval-episodes`` episodes) at
+the start, every ``--eval-every`` seconds of training and at the end of the budget.
+Ours is evaluated with ``training/metrics.py``'s ``evaluate`` on a batched env of
+``--eval-episodes`` worlds; the reference with its actor under
+``ExplorationType.DETERMINISTIC`` on a separate ``PettingZooWrapper`` env. The two
+envs compute the same reward (our navigation scenario is mpe2's simple_spread with
+``local_ratio`` 0.5), so the rewards compare. Targets: ours ≥ 10× the reference in
+overall frames/s and ≥ 3× in updates/s; ours reaches ``--target-reward`` (−35)
+within the budget.
+
+    python benchmarks/train_throughput.py [--seconds 60] [--eval-every 10]
+        [--frames-per-batch 1000] [--updates-per-batch 100] [--batch-size 1024]
+        [--num-envs 50] [--init-random-frames 0] [--profile-steps 0]
+        [--override critic=knn critic.k=2 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs import EnvBase, ExplorationType, PettingZooWrapper, set_exploration_type
+from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+sys.path.insert(0, str(Path(__file__).parent))
+from timing import Stopwatch, markdown_table  # noqa: E402
+
+from torchrl_safe_marl.training import builders  # noqa: E402
+from torchrl_safe_marl.training.config import validate  # noqa: E402
+from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
+from torchrl_safe_marl.training.update import gradient_step  # noqa: E402
+
+REFERENCE_GROUP = "agent"  # the group name of TorchRL's PettingZooWrapper over mpe2
+
+
+@dataclass
+class TrainingLoop:
+    """The parts one budgeted run needs; ``update`` is one gradient step on a minibatch."""
+
+    name: str
+    collector: Collector
+    buffer: TensorDictReplayBuffer
+    exploration: TensorDictModuleBase
+    update: Callable[[TensorDictBase], object]
+    evaluate: Callable[[], float]
+
+
+@dataclass
+class Checkpoint:
+    """The deterministic evaluation reward after ``train_s`` seconds of training."""
+
+    train_s: float
+    frames: int
+    updates: int
+    reward: float
+
+
+@dataclass
+class Round:
+    """One collected batch and, after the random warm-up, its gradient steps."""
+
+    frames: int
+    collect_s: float
+    updates: int
+    update_s: float
+    round_s: float  # collection + updates + buffer, exploration and weight bookkeeping
+    policy: bool  # collected by the policy (not the random warm-up)
+
+
+@dataclass
+class LoopResult:
+    """Rounds, timings and evaluations of one budgeted run.
+
+    Rates are medians over rounds (the machine is shared, so a slow round from a
+    burst of outside load moves a median less than a total): collection over the
+    rounds collected by the policy, updates/s and overall frames/s over the rounds
+    with gradient steps.
+    """
+
+    name: str
+    rounds: list[Round] = field(default_factory=list)
+    checkpoints: list[Checkpoint] = field(default_factory=list)
+
+    @property
+    def frames(self) -> int:
+        return sum(r.frames for r in self.rounds)
+
+    @property
+    def updates(self) -> int:
+        return sum(r.updates for r in self.rounds)
+
+    @property
+    def train_s(self) -> float:
+        return sum(r.round_s for r in self.rounds)
+
+    def _median(self, rates: list[float]) -> float:
+        return statistics.median(rates) if rates else float("nan")
+
+    @property
+    def collect_fps(self) -> float:
+        rounds = [r for r in self.rounds if r.policy] or self.rounds
+        return self._median([r.frames / r.collect_s for r in rounds])
+
+    @property
+    def updates_per_s(self) -> float:
+        return self._median([r.updates / r.update_s for r in self.rounds if r.updates])
+
+    @property
+    def overall_fps(self) -> float:
+        return self._median([r.frames / r.round_s for r in self.rounds if r.updates])
+
+    @property
+    def training_rounds(self) -> int:
+        return sum(1 for r in self.rounds if r.updates)
+
+    @property
+    def final_reward(self) -> float:
+        return self.checkpoints[-1].reward
+
+    def first_reaching(self, target: float) -> Checkpoint | None:
+        return next((c for c in self.checkpoints if c.reward >= target), None)
+
+
+def compose_config(args: argparse.Namespace) -> DictConfig:
+    """``conf/config.yaml`` with the benchmark's schedule and batch size."""
+    overrides = [
+        f"train.updates_per_batch={args.updates_per_batch}",
+        f"collector.frames_per_batch={args.frames_per_batch}",
+        f"collector.init_random_frames={args.init_random_frames}",
+        "collector.total_frames=1_000_000_000",  # the wall-clock budget ends the run
+        f"env.num_envs={args.num_envs}",
+        f"buffer.batch_size={args.batch_size}",
+        f"eval.episodes={args.eval_episodes}",
+        f"seed={args.seed}",
+        "logger=none",
+        "progress_bar=false",
+        *args.override,
+    ]
+    with initialize(version_base="1.3", config_path="../conf"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def build_ours(cfg: DictConfig) -> TrainingLoop:
+    """Our training parts, built by ``training/builders.py`` as ``train.py`` does."""
+    validate(cfg)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    env = builders.build_env(cfg, seed=cfg.seed)
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    group = builders.agents_of(env).group
+    actor = builders.build_actor(cfg, env)
+    exploration = builders.build_exploration(cfg, env, actor)
+    policy = builders.build_policy(actor, exploration)
+    loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
+    optimizers = builders.build_optimizers(cfg, loss)
+
+    def update(batch: TensorDictBase) -> dict[str, float]:
+        return gradient_step(loss, optimizers, target_updater, batch, cfg.algo.max_grad_norm)
+
+    return TrainingLoop(
+        name="ours",
+        collector=builders.build_collector(cfg, env, policy, frames_done=0),
+        buffer=builders.build_replay_buffer(cfg),
+        exploration=exploration,
+        update=update,
+        evaluate=lambda: evaluate(eval_env, actor, group, cfg.env.max_steps)["episode_reward"],
+    )
+
+
+def mpe2_simple_spread(n_agents: int, max_steps: int, seed: int) -> EnvBase:
+    """mpe2 ``simple_spread_v4`` with continuous actions in TorchRL's ``PettingZooWrapper``."""
+    from mpe2 import simple_spread_v4
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = PettingZooWrapper(
+            env=simple_spread_v4.parallel_env(
+                N=n_agents, continuous_actions=True, max_cycles=max_steps
+            )
+        )
+    env.set_seed(seed)
+    return env
+
+
+def reference_evaluate(
+    env: EnvBase, actor: TensorDictModuleBase, episodes: int, max_steps: int
+) -> float:
+    """Mean over ``episodes`` deterministic episodes of the reward summed over agents and steps."""
+    rewards = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            rollout = env.rollout(max_steps, actor)
+            rewards.append(rollout.get(("next", REFERENCE_GROUP, "reward")).sum().item())
+    return statistics.mean(rewards)
+
+
+def build_reference(cfg: DictConfig) -> TrainingLoop:
+    """TorchRL's multi-agent DDPG tutorial parts on mpe2, with our config's sizes and rates."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    group = REFERENCE_GROUP
+    n_agents, max_steps = cfg.env.n_agents, cfg.env.max_steps
+    env = mpe2_simple_spread(n_agents, max_steps, cfg.seed)
+    eval_env = mpe2_simple_spread(n_agents, max_steps, cfg.seed + 10_000)
+    observation_dim = env.observation_spec[group, "observation"].shape[-1]
+    action_spec = env.full_action_spec[group, "action"]
+    action_dim = action_spec.shape[-1]
+    num_cells = list(cfg.algo.num_cells)
+
+    actor = TensorDictSequential(
+        TensorDictModule(
+            MultiAgentMLP(
+                n_agent_inputs=observation_dim,
+                n_agent_outputs=action_dim,
+                n_agents=n_agents,
+                centralized=False,
+                share_params=cfg.algo.share_params,
+                depth=len(num_cells),
+                num_cells=num_cells,
+                activation_class=torch.nn.ReLU,
+            ),
+            in_keys=[(group, "observation")],
+            out_keys=[(group, "param")],
+        ),
+        TanhModule(in_keys=[(group, "param")], out_keys=[(group, "action")], spec=action_spec),
+    )
+    exploration = AdditiveGaussianModule(
+        spec=action_spec,
+        sigma_init=cfg.exploration.sigma_init,
+        sigma_end=cfg.exploration.sigma_end,
+        annealing_num_steps=cfg.exploration.annealing_num_steps,
+        action_key=(group, "action"),
+    )
+    critic_cells = list(cfg.critic.num_cells)
+    critic = TensorDictSequential(
+        TensorDictModule(
+            lambda observation, action: torch.cat([observation, action], dim=-1),
+            in_keys=[(group, "observation"), (group, "action")],
+            out_keys=[(group, "obs_action")],
+        ),
+        TensorDictModule(
+            MultiAgentMLP(
+                n_agent_inputs=observation_dim + action_dim,
+                n_agent_outputs=1,
+                n_agents=n_agents,
+                centralized=True,
+                share_params=False,
+                depth=len(critic_cells),
+                num_cells=critic_cells,
+                activation_class=torch.nn.ReLU,
+            ),
+            in_keys=[(group, "obs_action")],
+            out_keys=[(group, "state_action_value")],
+        ),
+    )
+    loss = DDPGLoss(actor_network=actor, value_network=critic, delay_value=True, loss_function="l2")
+    loss.set_keys(
+        state_action_value=(group, "state_action_value"),
+        reward=(group, "reward"),
+        done=(group, "done"),
+        terminated=(group, "terminated"),
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.algo.gamma)
+    target_updater = SoftUpdate(loss, tau=cfg.algo.tau)
+    optimizers = {
+        "loss_actor": torch.optim.Adam(
+            loss.actor_network_params.flatten_keys().values(), lr=cfg.algo.lr_actor
+        ),
+        "loss_value": torch.optim.Adam(
+            loss.value_network_params.flatten_keys().values(), lr=cfg.algo.lr_critic
+        ),
+    }
+    max_grad_norm = cfg.algo.max_grad_norm
+
+    def update(batch: TensorDictBase) -> None:
+        # the tutorial's step: one backward, clip and Adam step per loss, then the targets
+        losses = loss(batch)
+        for name, optimizer in optimizers.items():
+            losses[name].backward()
+            torch.nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], max_grad_norm)
+            optimizer.step()
+            optimizer.zero_grad()
+        target_updater.step()
+
+    collector = Collector(
+        env,
+        TensorDictSequential(actor, exploration),
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=cfg.collector.total_frames,
+        init_random_frames=cfg.collector.init_random_frames or None,
+        auto_register_policy_transforms=False,
+    )
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.buffer.size),
+        sampler=RandomSampler(),
+        batch_size=cfg.buffer.batch_size,
+    )
+    return TrainingLoop(
+        name="reference (TorchRL tutorial, mpe2)",
+        collector=collector,
+        buffer=buffer,
+        exploration=exploration,
+        update=update,
+        evaluate=lambda: reference_evaluate(eval_env, actor, cfg.eval.episodes, max_steps),
+    )
+
+
+class BudgetedRun:
+    """Runs ``loop`` one round at a time, evaluating every ``eval_every`` seconds of training."""
+
+    def __init__(
+        self,
+        loop: TrainingLoop,
+        *,
+        seconds: float,
+        eval_every: float,
+        updates_per_batch: int,
+        init_random_frames: int,
+        batch_size: int,
+    ) -> None:
+        self.loop = loop
+        self.seconds = seconds
+        self.eval_every = eval_every
+        self.updates_per_batch = updates_per_batch
+        self.init_random_frames = init_random_frames
+        self.batch_size = batch_size
+        self.result = LoopResult(loop.name)
+        self.batches = iter(loop.collector)
+        self.next_eval = eval_every
+        self.checkpoint()
+
+    @property
+    def done(self) -> bool:
+        return self.result.train_s >= self.seconds
+
+    def checkpoint(self) -> None:
+        result = self.result
+        reward = self.loop.evaluate()
+        result.checkpoints.append(Checkpoint(result.train_s, result.frames, result.updates, reward))
+
+    def run_round(self) -> None:
+        """Collect one batch, store it, anneal the noise and, after the warm-up, train."""
+        loop, result = self.loop, self.result
+        frames_before = result.frames
+        collect, update, whole = Stopwatch(), Stopwatch(), Stopwatch()
+        updates = 0
+        with whole:
+            with collect:
+                batch = next(self.batches)
+            frames = batch.numel()
+            loop.buffer.extend(batch.reshape(-1))
+            loop.exploration.step(frames)
+            if (
+                frames_before + frames >= self.init_random_frames
+                and len(loop.buffer) >= self.batch_size
+            ):
+                with update:
+                    for _ in range(self.updates_per_batch):
+                        loop.update(loop.buffer.sample())
+                updates = self.updates_per_batch
+                if hasattr(loop.exploration, "adapt"):
+                    loop.exploration.adapt(loop.buffer.sample())
+                loop.collector.update_policy_weights_()
+        result.rounds.append(
+            Round(
+                frames=frames,
+                collect_s=collect.seconds,
+                updates=updates,
+                update_s=update.seconds,
+                round_s=whole.seconds,
+                policy=frames_before >= self.init_random_frames,
+            )
+        )
+        if result.train_s >= self.next_eval or self.done:
+            self.checkpoint()
+            while self.next_eval <= result.train_s:
+                self.next_eval += self.eval_every
+        if self.done:
+            loop.collector.shutdown()
+
+
+def run_interleaved(runs: list[BudgetedRun]) -> None:
+    """Advance the run with the least training time by one round until all budgets are spent.
+
+    Interleaving puts both loops under the same outside load at the same time, which
+    a shared machine needs for their ratios to mean anything.
+    """
+    while active := [run for run in runs if not run.done]:
+        min(active, key=lambda run: run.result.train_s).run_round()
+
+
+def profile_updates(loops: list[TrainingLoop], steps: int, top: int = 30) -> list[str]:
+    """cProfile of ``steps`` gradient steps of each loop, by own time.
+
+    The loops take their steps in turn, on minibatches sampled beforehand from their
+    buffers, so that outside load falls on all of them alike.
+    """
+    profilers = [cProfile.Profile() for _ in loops]
+    batches = [[loop.buffer.sample() for _ in range(steps + 1)] for loop in loops]
+    for loop, loop_batches in zip(loops, batches):
+        loop.update(loop_batches[-1])  # warm-up
+    for step in range(steps):
+        for loop, profiler, loop_batches in zip(loops, profilers, batches):
+            profiler.enable()
+            loop.update(loop_batches[step])
+            profiler.disable()
+    reports = []
+    for profiler in profilers:
+        out = io.StringIO()
+        pstats.Stats(profiler, stream=out).sort_stats("tottime").print_stats(top)
+        reports.append(out.getvalue())
+    return reports
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="training time per loop")
+    parser.add_argument("--eval-every", type=float, default=10.0, help="seconds between evals")
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--frames-per-batch", type=int, default=1000)
+    parser.add_argument("--updates-per-batch", type=int, default=100)
+    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--num-envs", type=int, default=50, help="worlds of our batched env")
+    parser.add_argument(
+        "--init-random-frames",
+        type=int,
+        default=0,
+        help="uniformly random frames before the first update, in both loops (0: train from "
+        "the first round with a full minibatch, as the tutorial does; conf's default is 10000)",
+    )
+    parser.add_argument("--target-reward", type=float, default=-35.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--loops", choices=("both", "ours", "reference"), default="both", help="which loops to run"
+    )
+    parser.add_argument(
+        "--profile-steps",
+        type=int,
+        default=0,
+        help="after the runs, cProfile this many gradient steps of each loop",
+    )
+    parser.add_argument(
+        "--override", nargs="*", default=[], help="extra Hydra overrides for ours (and sizes)"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    cfg = compose_config(args)
+    builds = {"ours": build_ours, "reference": build_reference}
+    names = ("ours", "reference") if args.loops == "both" else (args.loops,)
+    print(
+        f"schedule: {args.updates_per_batch} updates per {args.frames_per_batch} frames, "
+        f"batch {args.batch_size}, {args.init_random_frames} random frames first, "
+        f"{args.seconds:g} s of training per loop, torch threads {torch.get_num_threads()}; "
+        f"ours: {cfg.env.num_envs} worlds, critic={cfg.critic.kind}, "
+        f"others_actions={cfg.algo.others_actions}\n",
+        flush=True,
+    )
+    loops = {name: builds[name](cfg) for name in names}
+    runs = {
+        name: BudgetedRun(
+            loop,
+            seconds=args.seconds,
+            eval_every=args.eval_every,
+            updates_per_batch=args.updates_per_batch,
+            init_random_frames=args.init_random_frames,
+            batch_size=args.batch_size,
+        )
+        for name, loop in loops.items()
+    }
+    wall, cpu = time.perf_counter(), time.process_time()
+    run_interleaved(list(runs.values()))
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    results = {name: run.result for name, run in runs.items()}
+    print(
+        f"{wall:.0f} s wall clock; this process used {100 * cpu / wall:.0f}% of one core "
+        "(less than 100%: outside load on the shared machine slowed both loops alike)"
+    )
+
+    header = (
+        "loop",
+        "train s",
+        "frames",
+        "updates",
+        "training rounds",
+        "collection frames/s",
+        "updates/s",
+        "overall frames/s (training rounds)",
+        "final eval reward",
+    )
+    rows = [
+        (
+            r.name,
+            r.train_s,
+            r.frames,
+            r.updates,
+            r.training_rounds,
+            r.collect_fps,
+            r.updates_per_s,
+            r.overall_fps,
+            r.final_reward,
+        )
+        for r in results.values()
+    ]
+    both = "ours" in results and "reference" in results
+    if both:
+        ours, ref = results["ours"], results["reference"]
+        rows.append(
+            (
+                "ratio ours / reference",
+                "",
+                "",
+                "",
+                "",
+                f"{ours.collect_fps / ref.collect_fps:.1f}×",
+                f"{ours.updates_per_s / ref.updates_per_s:.2f}×",
+                f"{ours.overall_fps / ref.overall_fps:.1f}×",
+                "",
+            )
+        )
+    print()
+    print(markdown_table(header, rows))
+
+    curve = [
+        (r.name, c.train_s, c.frames, c.updates, c.reward)
+        for r in results.values()
+        for c in r.checkpoints
+    ]
+    print()
+    print(markdown_table(("loop", "train s", "frames", "updates", "eval reward"), curve))
+
+    print()
+    if both:
+        checks = [
+            ("overall frames/s ≥ 10× the reference", ours.overall_fps / ref.overall_fps, 10.0),
+            ("updates/s ≥ 3× the reference", ours.updates_per_s / ref.updates_per_s, 3.0),
+        ]
+        for label, ratio, target in checks:
+            print(f"{'PASS' if ratio >= target else 'MISS'}  {label}: {ratio:.2f}×")
+    for result in results.values():
+        reached = result.first_reaching(args.target_reward)
+        best = max(c.reward for c in result.checkpoints)
+        status = (
+            f"reaches {args.target_reward:g} after {reached.train_s:.0f} s ({reached.frames} frames)"
+            if reached
+            else f"does not reach {args.target_reward:g} in {result.train_s:.0f} s (best {best:.1f})"
+        )
+        print(f"      {result.name}: {status}")
+    if both:
+        ours_reached = ours.first_reaching(args.target_reward)
+        ref_reached = ref.first_reaching(args.target_reward)
+        ok = ours_reached is not None and (
+            ref_reached is None or ours_reached.train_s < ref_reached.train_s
+        )
+        print(
+            f"{'PASS' if ok else 'MISS'}  ours reaches {args.target_reward:g} within the budget "
+            "before the reference does"
+        )
+
+    if args.profile_steps:
+        for loop, report in zip(
+            loops.values(), profile_updates(list(loops.values()), args.profile_steps)
+        ):
+            print(f"\ncProfile of {args.profile_steps} gradient steps, {loop.name}:")
+            print(report)
+
+
+if __name__ == "__main__":
+    main()
