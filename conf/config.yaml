@@ -17,7 +17,7 @@ torch_threads: 1             # intra-op threads; small MLPs run fastest on one
 
 collector:
   frames_per_batch: 1000     # env frames (worlds × steps) collected between training rounds
-  total_frames: 400_000      # frames of the whole run
+  total_frames: 1_500_000    # frames of the whole run
   init_random_frames: 10_000 # uniformly random actions first, to fill the buffer
 
 buffer:
@@ -29,11 +29,11 @@ train:
                              # is updates_per_batch · batch_size / frames_per_batch
 
 eval:
-  interval_frames: 20_000    # evaluate the deterministic policy every this many frames
+  interval_frames: 50_000    # evaluate the deterministic policy every this many frames
   episodes: 100              # evaluation episodes (run as that many parallel worlds)
 
 checkpoint:
-  interval_frames: 100_000   # save networks, optimisers, exploration state and counters
+  interval_frames: 250_000   # save networks, optimisers, exploration state and counters
 
 resume: null                 # path of a checkpoint to continue from
 progress_bar: true           # tqdm bar with the current reward

@@ -8,5 +8,5 @@ others_actions: batch      # batch: other agents' actions from the replay batch 
                            # policy: recomputed by their current actors (TorchRL DDPGLoss)
 policy_reg_coef: 0.001     # 1e-3·mean(pre-tanh action²), the reference implementation's regulariser
 max_grad_norm: 0.5         # gradient clipping (reference implementation: 0.5)
-share_params: false        # one actor for all agents (homogeneous teams)
+share_params: true         # one actor for all agents (homogeneous teams; learns faster on navigation)
 num_cells: [64, 64]        # actor hidden layers (paper 2×64; seed 003 uses 2×128)

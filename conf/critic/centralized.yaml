@@ -1,4 +1,4 @@
 # MADDPG's critic: Q_i sees every agent's observation and action.
 kind: centralized
 num_cells: [64, 64]        # hidden layers
-share_params: false        # one critic network for all agents
+share_params: true         # one critic for all agents, fed ego-first inputs (homogeneous teams)

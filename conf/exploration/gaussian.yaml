@@ -2,4 +2,4 @@
 kind: gaussian
 sigma_init: 0.5
 sigma_end: 0.05
-annealing_num_steps: 300_000   # frames over which σ goes from sigma_init to sigma_end
+annealing_num_steps: 600_000   # frames over which σ goes from sigma_init to sigma_end

@@ -1,0 +1,110 @@
+"""Learning benchmark: the default MADDPG run on navigation N=3 over seeds.
+
+Runs ``python -m torchrl_safe_marl.train`` as a Hydra multirun (joblib launcher)
+for every setting below and seeds 0, 1, 2, then reads the TensorBoard logs back
+and prints the final deterministic evaluation reward (mean ± std over seeds)
+beside the random policy and the scripted reference controller measured on the
+same evaluation worlds, and saves the learning curves (mean with a ±1 std band).
+
+    python benchmarks/learning.py [--seeds 0,1,2] [--jobs 1] [--extra "collector.total_frames=…"]
+
+Target (default MADDPG): at least −28.7 (85 % of the way from the random policy,
+about −75.5, to the scripted controller, about −20.4), mean over 3 seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
+
+from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.report import find_runs, save_curves, summary_table
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.metrics import evaluate
+
+ROOT = Path(__file__).resolve().parents[1]
+SETTINGS = {
+    "MADDPG (centralized critic)": [],
+    "independent DDPG": ["algo=iddpg", "critic=independent"],
+    "MADDPG, KNN critic K=1": ["critic=knn", "critic.k=1"],
+}
+TARGET = -28.7
+
+
+def baselines(extra: list[str]) -> dict[str, float]:
+    """Random and scripted policies on the evaluation worlds of the default run."""
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=extra)
+    with open_dict(cfg):
+        cfg.run_dir = "unused"
+    env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    spec = env.full_action_spec
+    torch.manual_seed(0)
+    return {
+        "random policy": evaluate(env, lambda td: td.update(spec.rand()), "agents", cfg.env.max_steps)[
+            "episode_reward"
+        ],
+        "scripted controller": evaluate(
+            env, NavigationController(cfg.env.n_agents), "agents", cfg.env.max_steps
+        )["episode_reward"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (joblib)")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learning")
+    parser.add_argument("--extra", default="", help="extra Hydra overrides for every run")
+    parser.add_argument(
+        "--reuse", action="store_true", help="do not rerun settings whose sweep directory is complete"
+    )
+    args = parser.parse_args()
+    extra = args.extra.split()
+    n_seeds = len(args.seeds.split(","))
+    for index, (label, overrides) in enumerate(SETTINGS.items()):
+        sweep_dir = args.out / f"setting_{index}"
+        if args.reuse and len(list(sweep_dir.glob("*/checkpoints/last.pt"))) == n_seeds:
+            print(f"[{label}] reusing {sweep_dir}")
+            continue
+        command = [
+            sys.executable, "-m", "torchrl_safe_marl.train", "-m",
+            f"seed={args.seeds}", *overrides, *extra, "progress_bar=false",
+            "hydra/launcher=joblib", f"hydra.launcher.n_jobs={args.jobs}",
+            f"hydra.sweep.dir={sweep_dir}",
+        ]
+        print(f"[{label}] {' '.join(command[2:])}", flush=True)
+        subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+
+    rows, curves = [], {}
+    for index, label in enumerate(SETTINGS):
+        runs = find_runs(args.out / f"setting_{index}")
+        finals = [run.scalars["eval/episode_reward"][1][-1] for run in runs]
+        minutes = [run.scalars["train/frames_per_s"][0][-1] / run.scalars["train/frames_per_s"][1][-1] / 60 for run in runs]
+        rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes)))
+        for run in runs:
+            run.setting = label
+        curves[label] = runs
+    print(summary_table([run for runs in curves.values() for run in runs]))
+    print()
+    print("| setting | seeds | final eval episode reward | minutes per run |")
+    print("|---|---|---|---|")
+    for label, n_seeds, mean, std, minutes in rows:
+        print(f"| {label} | {n_seeds} | {mean:.1f} ± {std:.1f} | {minutes:.1f} |")
+    for label, value in baselines(extra).items():
+        print(f"| {label} | – | {value:.1f} | – |")
+    path = save_curves([run for runs in curves.values() for run in runs], "eval/episode_reward", args.out / "learning_curves.png")
+    print(f"\nlearning curves: {path}")
+    maddpg = rows[0][2]
+    print(f"{'PASS' if maddpg >= TARGET else 'MISS'}  default MADDPG ≥ {TARGET}: {maddpg:.1f}")
+
+
+if __name__ == "__main__":
+    main()
