@@ -48,9 +48,9 @@ def baselines(extra: list[str]) -> dict[str, float]:
     spec = env.full_action_spec
     torch.manual_seed(0)
     return {
-        "random policy": evaluate(env, lambda td: td.update(spec.rand()), "agents", cfg.env.max_steps)[
-            "episode_reward"
-        ],
+        "random policy": evaluate(
+            env, lambda td: td.update(spec.rand()), "agents", cfg.env.max_steps
+        )["episode_reward"],
         "scripted controller": evaluate(
             env, NavigationController(cfg.env.n_agents), "agents", cfg.env.max_steps
         )["episode_reward"],
@@ -64,7 +64,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learning")
     parser.add_argument("--extra", default="", help="extra Hydra overrides for every run")
     parser.add_argument(
-        "--reuse", action="store_true", help="do not rerun settings whose sweep directory is complete"
+        "--reuse",
+        action="store_true",
+        help="do not rerun settings whose sweep directory is complete",
     )
     args = parser.parse_args()
     extra = args.extra.split()
@@ -75,9 +77,16 @@ def main() -> None:
             print(f"[{label}] reusing {sweep_dir}")
             continue
         command = [
-            sys.executable, "-m", "torchrl_safe_marl.train", "-m",
-            f"seed={args.seeds}", *overrides, *extra, "progress_bar=false",
-            "hydra/launcher=joblib", f"hydra.launcher.n_jobs={args.jobs}",
+            sys.executable,
+            "-m",
+            "torchrl_safe_marl.train",
+            "-m",
+            f"seed={args.seeds}",
+            *overrides,
+            *extra,
+            "progress_bar=false",
+            "hydra/launcher=joblib",
+            f"hydra.launcher.n_jobs={args.jobs}",
             f"hydra.sweep.dir={sweep_dir}",
         ]
         print(f"[{label}] {' '.join(command[2:])}", flush=True)
@@ -87,7 +96,10 @@ def main() -> None:
     for index, label in enumerate(SETTINGS):
         runs = find_runs(args.out / f"setting_{index}")
         finals = [run.scalars["eval/episode_reward"][1][-1] for run in runs]
-        minutes = [run.scalars["train/frames_per_s"][0][-1] / run.scalars["train/frames_per_s"][1][-1] / 60 for run in runs]
+        minutes = [
+            run.scalars["train/frames_per_s"][0][-1] / run.scalars["train/frames_per_s"][1][-1] / 60
+            for run in runs
+        ]
         rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes)))
         for run in runs:
             run.setting = label
@@ -100,7 +112,11 @@ def main() -> None:
         print(f"| {label} | {n_seeds} | {mean:.1f} ± {std:.1f} | {minutes:.1f} |")
     for label, value in baselines(extra).items():
         print(f"| {label} | – | {value:.1f} | – |")
-    path = save_curves([run for runs in curves.values() for run in runs], "eval/episode_reward", args.out / "learning_curves.png")
+    path = save_curves(
+        [run for runs in curves.values() for run in runs],
+        "eval/episode_reward",
+        args.out / "learning_curves.png",
+    )
     print(f"\nlearning curves: {path}")
     maddpg = rows[0][2]
     print(f"{'PASS' if maddpg >= TARGET else 'MISS'}  default MADDPG ≥ {TARGET}: {maddpg:.1f}")

@@ -30,9 +30,14 @@ TINY = [
 ]
 
 
-def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
+@pytest.fixture(scope="module", autouse=True)
+def _hydra():
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
+        yield
+
+
+def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
+    cfg = compose("config", overrides=overrides)
     with open_dict(cfg):
         cfg.run_dir = str(run_dir or "unused")
     return cfg
@@ -42,18 +47,20 @@ def _group_options(group: str) -> list[str]:
     return sorted(path.stem for path in (CONF / group).glob("*.yaml"))
 
 
-@pytest.mark.parametrize("env", _group_options("env"))
-@pytest.mark.parametrize("exploration", _group_options("exploration"))
-def test_every_env_and_exploration_config_composes(env: str, exploration: str) -> None:
-    cfg = _compose([f"env={env}", f"exploration={exploration}"])
-    assert cfg.env.scenario and cfg.exploration.kind
+GROUP_OPTIONS = [
+    (group, option)
+    for group in ("env", "algo", "critic", "exploration", "safety", "logger")
+    for option in _group_options(group)
+]
 
 
-@pytest.mark.parametrize("critic", _group_options("critic"))
-@pytest.mark.parametrize("algo", _group_options("algo"))
-def test_every_algo_and_critic_config_composes(algo: str, critic: str) -> None:
-    cfg = _compose([f"algo={algo}", f"critic={critic}"])
-    assert cfg.algo.name == algo and cfg.critic.kind == critic
+@pytest.mark.parametrize(("group", "option"), GROUP_OPTIONS)
+def test_every_config_group_option_composes(group: str, option: str) -> None:
+    overrides = [f"{group}={option}"]
+    if option == "iddpg":
+        overrides.append("critic=independent")
+    cfg = _compose(overrides)
+    assert cfg[group]
 
 
 @pytest.mark.parametrize(

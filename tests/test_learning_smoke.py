@@ -1,0 +1,43 @@
+"""A short MADDPG run learns: its deterministic policy beats the random policy clearly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
+
+from torchrl_safe_marl.train import train
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.metrics import evaluate
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+FRAMES = 100_000
+MARGIN = 15.0  # eval reward gain over the random policy that counts as learning
+
+
+def test_short_maddpg_run_beats_the_random_policy_on_navigation(tmp_path: Path) -> None:
+    overrides = [
+        f"collector.total_frames={FRAMES}",
+        "collector.init_random_frames=5000",
+        "buffer.size=100000",
+        f"eval.interval_frames={FRAMES}",
+        "eval.episodes=200",
+        f"checkpoint.interval_frames={FRAMES}",
+        "logger=none",
+        "progress_bar=false",
+    ]
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    with open_dict(cfg):
+        cfg.run_dir = str(tmp_path)
+    trained = train(cfg)["episode_reward"]
+
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    action_spec = eval_env.full_action_spec
+
+    def random_policy(td):
+        return td.update(action_spec.rand())
+
+    baseline = evaluate(eval_env, random_policy, "agents", cfg.env.max_steps)["episode_reward"]
+    assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"
