@@ -18,7 +18,8 @@ its clock):
   observation and action, ``DDPGLoss``, ``SoftUpdate``, two Adam optimisers, a
   ``Collector`` and a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``.
 
-Both loops use the same skeleton (collect a batch → ``buffer.extend`` →
+Both loops use the same skeleton (collect a batch → ``buffer.extend`` (ours: of
+the keys ``builders.replay_keys`` names, as ``train.py`` does) →
 ``exploration.step`` → ``--updates-per-batch`` gradient steps on minibatches of
 ``--batch-size`` → ``collector.update_policy_weights_()``), the same schedule,
 networks (2×64 ReLU MLPs), γ, τ, learning rates, gradient clipping, exploration σ
@@ -89,12 +90,17 @@ REFERENCE_GROUP = "agent"  # the group name of TorchRL's PettingZooWrapper over 
 
 @dataclass
 class TrainingLoop:
-    """The parts one budgeted run needs; ``update`` is one gradient step on a minibatch."""
+    """The parts one budgeted run needs.
+
+    ``stored`` picks what of a collected batch goes to the buffer, ``update`` is one
+    gradient step on a minibatch and ``evaluate`` the mean deterministic episode reward.
+    """
 
     name: str
     collector: Collector
     buffer: TensorDictReplayBuffer
     exploration: TensorDictModuleBase
+    stored: Callable[[TensorDictBase], TensorDictBase]
     update: Callable[[TensorDictBase], object]
     evaluate: Callable[[], float]
 
@@ -207,6 +213,7 @@ def build_ours(cfg: DictConfig) -> TrainingLoop:
     policy = builders.build_policy(actor, exploration)
     loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
     optimizers = builders.build_optimizers(cfg, loss)
+    stored_keys = builders.replay_keys(env)  # as train.py: only what the loss reads
 
     def update(batch: TensorDictBase) -> dict[str, float]:
         return gradient_step(loss, optimizers, target_updater, batch, cfg.algo.max_grad_norm)
@@ -216,6 +223,7 @@ def build_ours(cfg: DictConfig) -> TrainingLoop:
         collector=builders.build_collector(cfg, env, policy, frames_done=0),
         buffer=builders.build_replay_buffer(cfg),
         exploration=exploration,
+        stored=lambda batch: batch.select(*stored_keys),
         update=update,
         evaluate=lambda: evaluate(eval_env, actor, group, cfg.env.max_steps)["episode_reward"],
     )
@@ -354,6 +362,7 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
         collector=collector,
         buffer=buffer,
         exploration=exploration,
+        stored=lambda batch: batch,  # the tutorial stores the whole batch of its group
         update=update,
         evaluate=lambda: reference_evaluate(eval_env, actor, cfg.eval.episodes, max_steps),
     )
@@ -402,7 +411,7 @@ class BudgetedRun:
             with collect:
                 batch = next(self.batches)
             frames = batch.numel()
-            loop.buffer.extend(batch.reshape(-1))
+            loop.buffer.extend(loop.stored(batch).reshape(-1))
             loop.exploration.step(frames)
             if (
                 frames_before + frames >= self.init_random_frames
@@ -506,8 +515,9 @@ def main() -> None:
         f"schedule: {args.updates_per_batch} updates per {args.frames_per_batch} frames, "
         f"batch {args.batch_size}, {args.init_random_frames} random frames first, "
         f"{args.seconds:g} s of training per loop, torch threads {torch.get_num_threads()}; "
-        f"ours: {cfg.env.num_envs} worlds, critic={cfg.critic.kind}, "
-        f"others_actions={cfg.algo.others_actions}\n",
+        f"ours: {cfg.env.num_envs} worlds, critic={cfg.critic.kind} "
+        f"(share_params={cfg.critic.share_params}), others_actions={cfg.algo.others_actions}; "
+        f"both: actor share_params={cfg.algo.share_params}, reference critic share_params=False\n",
         flush=True,
     )
     loops = {name: builds[name](cfg) for name in names}
