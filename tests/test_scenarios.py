@@ -9,7 +9,12 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe_marl.envs import ParticleEnv
 from torchrl_safe_marl.envs.scenarios import SCENARIOS, Scenario, make_scenario
-from torchrl_safe_marl.envs.scenarios.constraints import ABSENT_VALUE, stopping_points
+from torchrl_safe_marl.envs.scenarios.base import other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    ABSENT_VALUE,
+    neighbour_count,
+    stopping_points,
+)
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.scenarios.tag import PRESETS
@@ -171,7 +176,34 @@ def test_episodes_start_without_overlaps(name: str) -> None:
     assert (scenario.info(world)["collisions"] == 0).all()
 
 
+NEIGHBOUR_PARAMETERS = [("navigation", "n_agent_neighbors")] + [
+    (name, parameter)
+    for name in NAMES
+    for parameter in ("n_agent_neighbors", "n_obstacle_neighbors")
+]
+
+
+@pytest.mark.parametrize(("name", "parameter"), NEIGHBOUR_PARAMETERS)
+def test_neighbour_count_beyond_the_available_raises_naming_the_range(
+    name: str, parameter: str
+) -> None:
+    with pytest.raises(ValueError, match=rf"^{parameter}=9 must be in \[0, \d+\]$"):
+        make_scenario(name, **{**CASES.get(name, {}), parameter: 9})
+
+
 # ---- helpers -------------------------------------------------------------------------------
+def test_neighbour_count_defaults_to_at_most_two() -> None:
+    assert [neighbour_count("n", None, available) for available in (0, 1, 2, 5)] == [0, 1, 2, 2]
+    assert neighbour_count("n", 3, 5) == 3
+    with pytest.raises(ValueError, match=r"^n=-1 must be in \[0, 5\]$"):
+        neighbour_count("n", -1, 5)
+
+
+def test_other_agents_lists_the_others_in_agent_order() -> None:
+    np.testing.assert_array_equal(other_agents(3), [[1, 2], [0, 2], [0, 1]])
+    assert other_agents(1).shape == (1, 0)
+
+
 def test_place_apart_keeps_the_minimum_distance() -> None:
     avoid = np.zeros((8, 1, 2))
     pos = place_apart(np.random.default_rng(0), 8, 5, -1.0, 1.0, 2, 0.3, avoid=avoid)

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from torchrl_safe_marl.envs.world import World
+from torchrl_safe_marl.envs.world import EntitySpec, World
 
 
 @dataclass
@@ -120,3 +120,50 @@ class Scenario(ABC):
 
     def extra_repr(self) -> str:
         return f"n_agents={self.n_agents}"
+
+
+def other_agents(n_agents: int) -> np.ndarray:
+    """Indices of the other agents of each agent, in agent order, ``[N, N−1]``.
+
+    Row ``i`` is ``0 .. i−1, i+1 .. N−1`` (mpe2's order of the other agents in an
+    observation).
+    """
+    not_self = ~np.eye(n_agents, dtype=bool)  # [N, N]
+    return np.nonzero(not_self)[1].reshape(n_agents, n_agents - 1)
+
+
+def entity_layout(
+    n_agents: int,
+    agent_size: float | np.ndarray,
+    n_marks: int = 0,
+    mark_size: float = 0.05,
+    n_obstacles: int = 0,
+    obstacle_size: float = 0.05,
+    agent_max_speed: float | np.ndarray = np.inf,
+) -> EntitySpec:
+    """Entities in the order every scenario uses: agents, marks, obstacles.
+
+    * ``N`` agents: movable and colliding, entities ``0 .. N−1``;
+    * ``n_marks`` marks (landmarks, targets): static and not colliding, next;
+    * ``n_obstacles`` obstacles: static and colliding, last.
+
+    Args:
+        n_agents: number of agents ``N``.
+        agent_size: agent radius, one for all or ``[N]``.
+        n_marks: number of marks.
+        mark_size: mark radius (mpe2's ``Entity.size`` default, 0.05).
+        n_obstacles: number of obstacles.
+        obstacle_size: obstacle radius.
+        agent_max_speed: agents' speed limit, one for all or ``[N]`` (``inf``: none).
+    """
+    kind = np.repeat([0, 1, 2], [n_agents, n_marks, n_obstacles])  # [E] agent, mark, obstacle
+    sizes = np.concatenate(
+        [
+            np.broadcast_to(np.asarray(agent_size, dtype=np.float64), (n_agents,)),
+            np.full(n_marks, mark_size),
+            np.full(n_obstacles, obstacle_size),
+        ]
+    )
+    max_speed = np.full(len(kind), np.inf)
+    max_speed[:n_agents] = agent_max_speed
+    return EntitySpec.build(sizes, movable=kind == 0, collide=kind != 1, max_speed=max_speed)

@@ -30,6 +30,23 @@ _EPS = 1e-9
 ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero sensitivity
 
 
+def neighbour_count(name: str, requested: int | None, available: int) -> int:
+    """How many nearest neighbours of one kind an agent is constrained against.
+
+    Args:
+        name: the scenario parameter, for the error message (``"n_agent_neighbors"``).
+        requested: the count asked for, or ``None`` for the default ``min(2, available)``.
+        available: how many neighbours of that kind an agent has.
+
+    Raises:
+        ValueError: if the count is outside ``[0, available]``.
+    """
+    count = min(2, available) if requested is None else int(requested)
+    if not 0 <= count <= available:
+        raise ValueError(f"{name}={count} must be in [0, {available}]")
+    return count
+
+
 def stopping_points(world: World) -> np.ndarray:
     """Where each entity would coast to rest with no force, ``[B, E, D]``."""
     return world.pos + world.vel * (world.dt / world.damping)
@@ -137,3 +154,8 @@ def pair_collisions(world: World, rows: slice | np.ndarray, cols: slice | np.nda
     cols_idx = np.arange(world.n_entities)[cols]
     overlap = world.distances(rows_idx, cols_idx) < size[rows_idx, None] + size[None, cols_idx]
     return overlap & (rows_idx[:, None] != cols_idx[None, :])
+
+
+def overlap_counts(world: World, others: slice | np.ndarray) -> np.ndarray:
+    """Number of the entities ``others`` that each agent overlaps, ``[B, N]``."""
+    return pair_collisions(world, slice(0, world.n_agents), others).sum(axis=-1)

@@ -39,11 +39,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    entity_layout,
+    other_agents,
+)
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    collision_constraints,
+    neighbour_count,
+    overlap_counts,
+)
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.world import World
 
 OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
@@ -115,26 +124,15 @@ class Formation(Scenario):
         self.edge_prob = float(edge_prob)
         self.agent_penalty = float(agent_penalty)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_agent_neighbors = (
-            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
+        self.n_agent_neighbors = neighbour_count(
+            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
         )
-        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
-            raise ValueError(
-                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
-            )
-        self.n_obstacle_neighbors = (
-            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
+        self.n_obstacle_neighbors = neighbour_count(
+            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
         )
-        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
-            raise ValueError(
-                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
-            )
         self.constraint_margin = float(constraint_margin)
         self.tolerance = float(tolerance)
-        # Other agents of each agent in agent order, [N, N-1].
-        self._others = np.array(
-            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)]
-        )
+        self._others = other_agents(self.n_agents)  # [N, N-1]
         self.shape = np.zeros((0, self.n_agents, self.dim_p))  # [B, N, D] target shape
         self.edges = np.zeros((0, self.n_agents, self.n_agents), dtype=bool)  # [B, N, N]
         self.target_length = np.zeros((0, self.n_agents, self.n_agents))  # [B, N, N]
@@ -150,9 +148,12 @@ class Formation(Scenario):
         return 1.0 if self.boundary is None else self.boundary
 
     def make_world(self, num_envs: int) -> World:
-        is_agent = np.arange(self.n_agents + self.n_obstacles) < self.n_agents
-        sizes = np.where(is_agent, self.agent_size, self.obstacle_size)
-        spec = EntitySpec.build(sizes, movable=is_agent, collide=np.ones_like(is_agent))
+        spec = entity_layout(
+            self.n_agents,
+            self.agent_size,
+            n_obstacles=self.n_obstacles,
+            obstacle_size=self.obstacle_size,
+        )
         self.shape = np.zeros((num_envs, self.n_agents, self.dim_p))
         self.edges = np.zeros((num_envs, self.n_agents, self.n_agents), dtype=bool)
         self.target_length = np.zeros((num_envs, self.n_agents, self.n_agents))
@@ -218,17 +219,11 @@ class Formation(Scenario):
     def agent_collisions(self, world: World) -> np.ndarray:
         """Number of other agents each agent overlaps, ``[B, N]``."""
         agents = slice(0, self.n_agents)
-        return world.memo(
-            "agent_collisions", lambda: pair_collisions(world, agents, agents).sum(axis=-1)
-        )
+        return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
     def obstacle_collisions(self, world: World) -> np.ndarray:
         """Number of obstacles each agent overlaps, ``[B, N]``."""
-        agents = slice(0, self.n_agents)
-        return world.memo(
-            "obstacle_collisions",
-            lambda: pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1),
-        )
+        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
 
     def observation(self, world: World) -> np.ndarray:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]

@@ -21,9 +21,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    entity_layout,
+    other_agents,
+)
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    collision_constraints,
+    neighbour_count,
+    overlap_counts,
+)
+from torchrl_safe_marl.envs.world import World
 
 CAPTURE_RADIUS = 0.1  # mpe2 simple_spread Scenario.CAPTURE_RADIUS
 
@@ -72,31 +81,20 @@ class Navigation(Scenario):
         self.n_landmarks = self.n_agents if n_landmarks is None else int(n_landmarks)
         self.local_ratio = float(local_ratio)
         self.agent_size = float(agent_size)
-        self.n_agent_neighbors = (
-            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
+        self.n_agent_neighbors = neighbour_count(
+            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
         )
-        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
-            raise ValueError(
-                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
-            )
         self.constraint_margin = float(constraint_margin)
         self.include_comm = include_comm
         self.terminate_on_success = terminate_on_success
-        # Other agents of each agent in agent order, [N, N-1] (mpe2's observation order).
-        self._others = np.array(
-            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
-            dtype=int,
-        ).reshape(self.n_agents, self.n_agents - 1)
+        self._others = other_agents(self.n_agents)  # [N, N-1], mpe2's observation order
 
     @property
     def landmark_slice(self) -> slice:
         return slice(self.n_agents, self.n_agents + self.n_landmarks)
 
     def make_world(self, num_envs: int) -> World:
-        n_entities = self.n_agents + self.n_landmarks
-        is_agent = np.arange(n_entities) < self.n_agents
-        sizes = np.where(is_agent, self.agent_size, 0.05)  # mpe2 Entity.size default 0.05
-        spec = EntitySpec.build(sizes, movable=is_agent, collide=is_agent)
+        spec = entity_layout(self.n_agents, self.agent_size, n_marks=self.n_landmarks)
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
@@ -120,9 +118,7 @@ class Navigation(Scenario):
     def agent_collisions(self, world: World) -> np.ndarray:
         """Number of other agents each agent overlaps, ``[B, N]``."""
         agents = slice(0, self.n_agents)
-        return world.memo(
-            "agent_collisions", lambda: pair_collisions(world, agents, agents).sum(axis=-1)
-        )
+        return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
     def observation(self, world: World) -> np.ndarray:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]

@@ -30,11 +30,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.scenarios.base import Constraints, entity_layout
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    collision_constraints,
+    neighbour_count,
+    overlap_counts,
+)
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.world import World
 
 OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
@@ -94,13 +98,9 @@ class Obstacles(Navigation):
         self.n_obstacles = int(n_obstacles)
         self.obstacle_size = float(obstacle_size)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_obstacle_neighbors = (
-            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
+        self.n_obstacle_neighbors = neighbour_count(
+            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
         )
-        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
-            raise ValueError(
-                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
-            )
 
     @property
     def obstacle_idx(self) -> np.ndarray:
@@ -109,10 +109,13 @@ class Obstacles(Navigation):
         return np.arange(start, start + self.n_obstacles)
 
     def make_world(self, num_envs: int) -> World:
-        # 0: agent, 1: landmark, 2: obstacle; [E]
-        kind = np.repeat([0, 1, 2], [self.n_agents, self.n_landmarks, self.n_obstacles])
-        sizes = np.array([self.agent_size, 0.05, self.obstacle_size])[kind]
-        spec = EntitySpec.build(sizes, movable=kind == 0, collide=kind != 1)
+        spec = entity_layout(
+            self.n_agents,
+            self.agent_size,
+            n_marks=self.n_landmarks,
+            n_obstacles=self.n_obstacles,
+            obstacle_size=self.obstacle_size,
+        )
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
@@ -134,11 +137,7 @@ class Obstacles(Navigation):
 
     def obstacle_collisions(self, world: World) -> np.ndarray:
         """Number of obstacles each agent overlaps, ``[B, N]``."""
-        agents = slice(0, self.n_agents)
-        return world.memo(
-            "obstacle_collisions",
-            lambda: pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1),
-        )
+        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
 
     def observation(self, world: World) -> np.ndarray:
         obstacles = world.pos[:, self.obstacle_idx]  # [B, M, D]

@@ -40,11 +40,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    entity_layout,
+    other_agents,
+)
+from torchrl_safe_marl.envs.scenarios.constraints import (
+    collision_constraints,
+    neighbour_count,
+    overlap_counts,
+    pair_collisions,
+)
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.world import World
 
 PRESETS: dict[str, dict[str, int]] = {
     "1v1": {"n_pursuers": 1, "n_evaders": 1},
@@ -127,26 +137,16 @@ class Tag(Scenario):
         self.catch_reward = float(catch_reward)
         self.shaping = shaping
         largest_team = max(self.n_pursuers, self.n_evaders)
-        self.n_agent_neighbors = (
-            min(2, largest_team - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
+        self.n_agent_neighbors = neighbour_count(
+            "n_agent_neighbors", n_agent_neighbors, largest_team - 1
         )
-        if not 0 <= self.n_agent_neighbors <= largest_team - 1:
-            raise ValueError(
-                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {largest_team - 1}]"
-            )
-        self.n_obstacle_neighbors = (
-            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
+        self.n_obstacle_neighbors = neighbour_count(
+            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
         )
-        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
-            raise ValueError(
-                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
-            )
         self.constraint_margin = float(constraint_margin)
         self.terminate_on_success = terminate_on_success
         self._team_mates = self.is_pursuer[:, None] == self.is_pursuer[None, :]  # [N, N]
-        self._others = np.array(
-            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)]
-        )
+        self._others = other_agents(self.n_agents)  # [N, N-1]
 
     def groups(self) -> dict[str, slice]:
         return {
@@ -168,13 +168,12 @@ class Tag(Scenario):
         return np.arange(self.n_agents, self.n_agents + self.n_obstacles)
 
     def make_world(self, num_envs: int) -> World:
-        is_agent = np.arange(self.n_agents + self.n_obstacles) < self.n_agents
-        obstacle = np.full(self.n_obstacles, self.obstacle_size)
-        spec = EntitySpec.build(
-            np.concatenate([self.agent_size, obstacle]),
-            movable=is_agent,
-            collide=np.ones_like(is_agent),
-            max_speed=np.concatenate([self.agent_max_speed, np.full(self.n_obstacles, np.inf)]),
+        spec = entity_layout(
+            self.n_agents,
+            self.agent_size,
+            n_obstacles=self.n_obstacles,
+            obstacle_size=self.obstacle_size,
+            agent_max_speed=self.agent_max_speed,
         )
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
@@ -224,7 +223,7 @@ class Tag(Scenario):
         def compute() -> np.ndarray:
             agents = slice(0, self.n_agents)
             mates = (pair_collisions(world, agents, agents) & self._team_mates).sum(axis=-1)
-            return mates + pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1)
+            return mates + overlap_counts(world, self.obstacle_idx)
 
         return world.memo("collisions", compute)
 

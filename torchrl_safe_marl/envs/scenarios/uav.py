@@ -47,22 +47,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
-from torchrl_safe_marl.envs.scenarios.constraints import (
-    collision_constraints,
-    pair_collisions,
-    stopping_points,
-)
+from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, stopping_points
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
+    OBSTACLE_COLOR,
+    TARGET_COLOR,
+    TargetScenario,
+)
+from torchrl_safe_marl.envs.world import World
 
 REWARDS = ("table", "shaped")
-TARGET_COLOR = (0.6, 0.6, 0.95)
-OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 _EPS = 1e-9
 
 
-class UAV(Scenario):
+class UAV(TargetScenario):
     """3-D target navigation of UAVs steered by pitch and yaw.
 
     Args:
@@ -93,6 +92,7 @@ class UAV(Scenario):
 
     name = "uav"
     dim_p = 3
+    target_size = 0.05
 
     def __init__(
         self,
@@ -110,39 +110,23 @@ class UAV(Scenario):
         constraint_margin: float = 0.0,
         capture_radius: float = 0.1,
     ) -> None:
-        super().__init__(n_agents)
+        super().__init__(
+            n_agents,
+            n_obstacles,
+            obstacle_size,
+            n_agent_neighbors,
+            n_obstacle_neighbors,
+            constraint_margin,
+            capture_radius,
+        )
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; known: {REWARDS}")
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
         self.uav_size = float(uav_size)
         self.accel = float(accel)
         self.max_speed = float(max_speed)
         self.reward_kind = reward
         self.collision_penalty = float(collision_penalty)
         self.ground = ground
-        self.n_agent_neighbors = (
-            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
-        )
-        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
-            raise ValueError(
-                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
-            )
-        self.n_obstacle_neighbors = (
-            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
-        )
-        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
-            raise ValueError(
-                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
-            )
-        self.constraint_margin = float(constraint_margin)
-        self.capture_radius = float(capture_radius)
-        self._others = np.array(
-            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
-            dtype=int,
-        ).reshape(self.n_agents, self.n_agents - 1)
         self.prev_distance = np.zeros((0, self.n_agents))  # [B, N] before the last step
         self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state
 
@@ -150,24 +134,8 @@ class UAV(Scenario):
     def action_dim(self) -> int:
         return 2  # pitch, yaw
 
-    @property
-    def target_slice(self) -> slice:
-        return slice(self.n_agents, 2 * self.n_agents)
-
-    @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after UAVs and targets)."""
-        return np.arange(2 * self.n_agents, 2 * self.n_agents + self.n_obstacles)
-
     def make_world(self, num_envs: int) -> World:
-        # 0: UAV, 1: target, 2: obstacle; [E]
-        kind = np.repeat([0, 1, 2], [self.n_agents, self.n_agents, self.n_obstacles])
-        spec = EntitySpec.build(
-            np.array([self.uav_size, 0.05, self.obstacle_size])[kind],
-            movable=kind == 0,
-            collide=kind != 1,
-            max_speed=np.where(kind == 0, self.max_speed, np.inf),
-        )
+        spec = self.entities(self.uav_size, self.max_speed)
         self.prev_distance = np.zeros((num_envs, self.n_agents))
         self._last_distance = np.zeros((num_envs, self.n_agents))
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
@@ -216,35 +184,17 @@ class UAV(Scenario):
         self._last_distance = self.target_distance(world).copy()
 
     # ---- per-step quantities -------------------------------------------------------------
-    def target_distance(self, world: World) -> np.ndarray:
-        """Distance of every UAV to its own target, ``[B, N]``."""
-        return world.memo(
-            "target_distance",
-            lambda: np.linalg.norm(world.pos[:, self.target_slice] - world.agent_pos, axis=-1),
-        )
-
     def heading_angle(self, world: World) -> np.ndarray:
         """Angle ``α`` between each UAV's velocity and its target direction, ``[B, N]``."""
 
         def compute() -> np.ndarray:
-            to_target = world.pos[:, self.target_slice] - world.agent_pos  # [B, N, 3]
+            to_target = self.to_target(world)  # [B, N, 3]
             vel = world.agent_vel
             norms = np.linalg.norm(vel, axis=-1) * np.linalg.norm(to_target, axis=-1)
             cosine = np.einsum("bnd,bnd->bn", vel, to_target) / np.maximum(norms, _EPS)
             return np.arccos(np.clip(cosine, -1.0, 1.0))
 
         return world.memo("heading_angle", compute)
-
-    def collisions(self, world: World) -> np.ndarray:
-        """Number of UAVs and obstacles each UAV overlaps, ``[B, N]``."""
-
-        def compute() -> np.ndarray:
-            agents = slice(0, self.n_agents)
-            with_agents = pair_collisions(world, agents, agents).sum(axis=-1)
-            with_obstacles = pair_collisions(world, agents, self.obstacle_idx).sum(axis=-1)
-            return with_agents + with_obstacles
-
-        return world.memo("collisions", compute)
 
     def observation(self, world: World) -> np.ndarray:
         pos = world.agent_pos  # [B, N, 3]
@@ -303,13 +253,5 @@ class UAV(Scenario):
             "angle": self.heading_angle(world),
         }
 
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
-        colors[self.target_slice] = TARGET_COLOR
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
-        return colors
-
     def extra_repr(self) -> str:
-        return (
-            f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, reward={self.reward_kind!r}"
-        )
+        return f"{super().extra_repr()}, reward={self.reward_kind!r}"

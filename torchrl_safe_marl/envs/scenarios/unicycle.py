@@ -49,17 +49,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, pair_collisions
+from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
+    OBSTACLE_COLOR,
+    TARGET_COLOR,
+    TargetScenario,
+)
+from torchrl_safe_marl.envs.world import World
 
-TARGET_COLOR = (0.6, 0.6, 0.95)
-OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 _EPS = 1e-9
 
 
-class Unicycle(Scenario):
+class Unicycle(TargetScenario):
     """Unicycle robots driving to the corners of a square without colliding.
 
     Args:
@@ -89,6 +92,7 @@ class Unicycle(Scenario):
     """
 
     name = "unicycle"
+    target_size = 0.02
 
     def __init__(
         self,
@@ -106,60 +110,28 @@ class Unicycle(Scenario):
         constraint_margin: float = 0.0,
         capture_radius: float = 0.05,
     ) -> None:
-        super().__init__(n_agents)
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
+        super().__init__(
+            n_agents,
+            n_obstacles,
+            obstacle_size,
+            n_agent_neighbors,
+            n_obstacle_neighbors,
+            constraint_margin,
+            capture_radius,
+        )
         self.arena = np.broadcast_to(np.asarray(arena, dtype=np.float64), (self.dim_p,)).copy()
         if (self.arena <= robot_size).any():
             raise ValueError(f"arena={tuple(arena)} must exceed robot_size={robot_size}")
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
         self.robot_size = float(robot_size)
         self.max_linear_speed = float(max_linear_speed)
         self.max_angular_speed = float(max_angular_speed)
         self.collision_penalty = float(collision_penalty)
-        self.n_agent_neighbors = (
-            min(2, self.n_agents - 1) if n_agent_neighbors is None else int(n_agent_neighbors)
-        )
-        if not 0 <= self.n_agent_neighbors <= self.n_agents - 1:
-            raise ValueError(
-                f"n_agent_neighbors={self.n_agent_neighbors} must be in [0, {self.n_agents - 1}]"
-            )
-        self.n_obstacle_neighbors = (
-            min(2, self.n_obstacles) if n_obstacle_neighbors is None else int(n_obstacle_neighbors)
-        )
-        if not 0 <= self.n_obstacle_neighbors <= self.n_obstacles:
-            raise ValueError(
-                f"n_obstacle_neighbors={self.n_obstacle_neighbors} must be in [0, {self.n_obstacles}]"
-            )
-        self.constraint_margin = float(constraint_margin)
-        self.capture_radius = float(capture_radius)
         angle = -np.pi / 2 + 2 * np.pi * np.arange(self.n_agents) / self.n_agents
         self.targets = target_radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1)  # [N, 2]
-        self._others = np.array(
-            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
-            dtype=int,
-        ).reshape(self.n_agents, self.n_agents - 1)
         self.heading = np.zeros((0, self.n_agents))  # θ, [B, N]
 
-    @property
-    def target_slice(self) -> slice:
-        return slice(self.n_agents, 2 * self.n_agents)
-
-    @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after robots and targets)."""
-        return np.arange(2 * self.n_agents, 2 * self.n_agents + self.n_obstacles)
-
     def make_world(self, num_envs: int) -> World:
-        # 0: robot, 1: target, 2: obstacle; [E]
-        kind = np.repeat([0, 1, 2], [self.n_agents, self.n_agents, self.n_obstacles])
-        spec = EntitySpec.build(
-            np.array([self.robot_size, 0.02, self.obstacle_size])[kind],
-            movable=kind == 0,
-            collide=kind != 1,
-            max_speed=np.where(kind == 0, self.max_linear_speed, np.inf),
-        )
+        spec = self.entities(self.robot_size, self.max_linear_speed)
         self.heading = np.zeros((num_envs, self.n_agents))
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
@@ -201,24 +173,6 @@ class Unicycle(Scenario):
         return None  # the velocity direction depends on the turn action
 
     # ---- per-step quantities -------------------------------------------------------------
-    def to_target(self, world: World) -> np.ndarray:
-        """Vector from each robot to its target, ``[B, N, 2]``."""
-        return world.pos[:, self.target_slice] - world.agent_pos
-
-    def target_distance(self, world: World) -> np.ndarray:
-        """Distance of every robot to its target, ``[B, N]``."""
-        return world.memo("target_distance", lambda: np.linalg.norm(self.to_target(world), axis=-1))
-
-    def collisions(self, world: World) -> np.ndarray:
-        """Number of robots and obstacles each robot overlaps, ``[B, N]``."""
-
-        def compute() -> np.ndarray:
-            robots = slice(0, self.n_agents)
-            with_robots = pair_collisions(world, robots, robots).sum(axis=-1)
-            return with_robots + pair_collisions(world, robots, self.obstacle_idx).sum(axis=-1)
-
-        return world.memo("collisions", compute)
-
     def out_of_bounds(self, world: World) -> np.ndarray:
         """Whether a robot reaches past an arena wall, ``[B, N]``."""
         return (np.abs(world.agent_pos) + self.robot_size > self.arena).any(axis=-1)
@@ -270,12 +224,3 @@ class Unicycle(Scenario):
 
     def terminated(self, world: World) -> np.ndarray:
         return self.crashed(world).any(axis=-1)
-
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
-        colors[self.target_slice] = TARGET_COLOR
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
-        return colors
-
-    def extra_repr(self) -> str:
-        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

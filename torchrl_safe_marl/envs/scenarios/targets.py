@@ -1,0 +1,110 @@
+"""Agents that each travel to a target of their own, among static obstacles.
+
+The layout and the per-step quantities shared by :mod:`.uav` and :mod:`.unicycle`:
+the world holds the ``N`` agents, then one target per agent (agent ``i``'s target is
+entity ``N + i``; static, not colliding), then ``M`` static obstacles.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios.base import Scenario, entity_layout, other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import neighbour_count, overlap_counts
+from torchrl_safe_marl.envs.world import EntitySpec, World
+
+TARGET_COLOR = (0.6, 0.6, 0.95)
+OBSTACLE_COLOR = (0.1, 0.1, 0.1)
+
+
+class TargetScenario(Scenario):
+    """Base of the scenarios where every agent has its own target.
+
+    Args:
+        n_agents: number of agents ``N`` (and of targets).
+        n_obstacles: number of static obstacles ``M``.
+        obstacle_size: obstacle radius.
+        n_agent_neighbors: other agents each agent has a collision constraint for,
+            default ``min(2, N − 1)``.
+        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+            default ``min(2, M)``.
+        constraint_margin: clearance added to the sum of radii in the constraints.
+        capture_radius: distance to the target that counts as reached.
+    """
+
+    target_size: ClassVar[float]  # radius of a target (it does not collide)
+
+    def __init__(
+        self,
+        n_agents: int,
+        n_obstacles: int,
+        obstacle_size: float,
+        n_agent_neighbors: int | None,
+        n_obstacle_neighbors: int | None,
+        constraint_margin: float,
+        capture_radius: float,
+    ) -> None:
+        super().__init__(n_agents)
+        if int(n_obstacles) < 0:
+            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
+        self.n_obstacles = int(n_obstacles)
+        self.obstacle_size = float(obstacle_size)
+        self.n_agent_neighbors = neighbour_count(
+            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
+        )
+        self.n_obstacle_neighbors = neighbour_count(
+            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
+        )
+        self.constraint_margin = float(constraint_margin)
+        self.capture_radius = float(capture_radius)
+        self._others = other_agents(self.n_agents)  # [N, N-1]
+
+    @property
+    def target_slice(self) -> slice:
+        return slice(self.n_agents, 2 * self.n_agents)
+
+    @property
+    def obstacle_idx(self) -> np.ndarray:
+        """Entity indices of the obstacles, ``[M]`` (after agents and targets)."""
+        return np.arange(2 * self.n_agents, 2 * self.n_agents + self.n_obstacles)
+
+    def entities(self, agent_size: float, agent_max_speed: float) -> EntitySpec:
+        """Agents, their targets, obstacles (:func:`.base.entity_layout`)."""
+        return entity_layout(
+            self.n_agents,
+            agent_size,
+            n_marks=self.n_agents,
+            mark_size=self.target_size,
+            n_obstacles=self.n_obstacles,
+            obstacle_size=self.obstacle_size,
+            agent_max_speed=agent_max_speed,
+        )
+
+    # ---- per-step quantities -------------------------------------------------------------
+    def to_target(self, world: World) -> np.ndarray:
+        """Vector from each agent to its target, ``[B, N, D]``."""
+        return world.pos[:, self.target_slice] - world.agent_pos
+
+    def target_distance(self, world: World) -> np.ndarray:
+        """Distance of every agent to its own target, ``[B, N]``."""
+        return world.memo("target_distance", lambda: np.linalg.norm(self.to_target(world), axis=-1))
+
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of agents and obstacles each agent overlaps, ``[B, N]``."""
+
+        def compute() -> np.ndarray:
+            with_agents = overlap_counts(world, slice(0, self.n_agents))
+            return with_agents + overlap_counts(world, self.obstacle_idx)
+
+        return world.memo("collisions", compute)
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        colors = super().entity_colors(world)
+        colors[self.target_slice] = TARGET_COLOR
+        colors[self.obstacle_idx] = OBSTACLE_COLOR
+        return colors
+
+    def extra_repr(self) -> str:
+        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"
