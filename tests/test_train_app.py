@@ -150,5 +150,5 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
         (run_dir / ".hydra").mkdir()
         (run_dir / ".hydra" / "overrides.yaml").write_text(f"- seed={seed}\n- critic=centralized\n")
     table = report.main([str(tmp_path)])
-    assert "| critic=centralized | 2 |" in table
+    assert "| default | 2 |" in table  # the override shared by every run names no setting
     assert (tmp_path / "eval_episode_reward.png").is_file()

@@ -51,28 +51,36 @@ def read_scalars(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return result
 
 
-def describe(overrides: list[str]) -> tuple[str, int | None]:
-    """The setting label (overrides without the seed) and the seed of a run."""
-    seed, kept = None, []
+def describe(overrides: list[str]) -> tuple[set[str], int | None]:
+    """The overrides that define a run's setting (all but the seed) and its seed."""
+    seed, kept = None, set()
     for override in overrides:
         key, _, value = override.partition("=")
         if key.lstrip("+") == "seed":
             seed = int(value)
         elif not key.lstrip("+").startswith(IGNORED_OVERRIDES):
-            kept.append(override)
-    return (" ".join(sorted(kept)) or "default"), seed
+            kept.add(override)
+    return kept, seed
 
 
 def find_runs(sweep_dir: Path) -> list[Run]:
-    """Runs under ``sweep_dir`` that have TensorBoard logs."""
-    runs = []
+    """Runs under ``sweep_dir`` that have TensorBoard logs.
+
+    A run's setting is named by the overrides in which it differs from the other
+    runs of the sweep (those shared by every run say nothing about the setting).
+    """
+    found = []
     for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
         run_dir = overrides_file.parent.parent
-        if not (run_dir / "tensorboard").is_dir():
-            continue
-        setting, seed = describe(yaml.safe_load(overrides_file.read_text()) or [])
-        runs.append(Run(run_dir, setting, seed, read_scalars(run_dir)))
-    return runs
+        if (run_dir / "tensorboard").is_dir():
+            found.append((run_dir, *describe(yaml.safe_load(overrides_file.read_text()) or [])))
+    if not found:
+        return []
+    shared = set.intersection(*(overrides for _, overrides, _ in found))
+    return [
+        Run(run_dir, " ".join(sorted(overrides - shared)) or "default", seed, read_scalars(run_dir))
+        for run_dir, overrides, seed in found
+    ]
 
 
 def summary_table(runs: list[Run], metrics: tuple[str, ...] = FINAL_METRICS) -> str:

@@ -1,0 +1,7 @@
+# Formation control with obstacles inside a bounded arena (seed 001, task 4).
+defaults:
+  - formation
+  - _self_
+n_obstacles: 2
+n_obstacle_neighbors: 2
+boundary: 1.0

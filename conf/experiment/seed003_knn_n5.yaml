@@ -1,0 +1,11 @@
+# @package _global_
+# Seed 003, fig. 10: the K-nearest-neighbour critic (K=2 of N=5) against the full critic.
+env:
+  n_agents: 5
+critic:
+  k: 2
+hydra:
+  sweeper:
+    params:
+      critic: centralized,knn
+      seed: 0,1,2
