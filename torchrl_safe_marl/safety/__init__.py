@@ -1,5 +1,11 @@
 """Safety layer: constraint models, batched projections, the policy module and env transform."""
 
+from torchrl_safe_marl.safety.constraint_model import (
+    AnalyticConstraintModel,
+    ConstraintModelConfig,
+    LearnedConstraintModel,
+)
+from torchrl_safe_marl.safety.layer import SOLVERS, SafetyLayer, SafetyTransform
 from torchrl_safe_marl.safety.projection import (
     ProjectionResult,
     closed_form_projection,
@@ -10,7 +16,13 @@ from torchrl_safe_marl.safety.projection import (
 )
 
 __all__ = [
+    "SOLVERS",
+    "AnalyticConstraintModel",
+    "ConstraintModelConfig",
+    "LearnedConstraintModel",
     "ProjectionResult",
+    "SafetyLayer",
+    "SafetyTransform",
     "closed_form_projection",
     "joint_constraint_matrix",
     "joint_projection",

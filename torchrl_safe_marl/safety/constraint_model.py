@@ -1,0 +1,290 @@
+"""Models of the constraints' sensitivity to the action, ``g_k = ∂c_k(s')/∂a``.
+
+Dalal et al. (2018, arXiv 1801.08757) linearize each constraint around the current
+state (eq. 2):
+
+    c_k(s') ≈ c_k(s) + g(o; w_k)ᵀ a,
+
+with ``g(o; w_k)`` a small network of the observation, one per constraint, fitted on
+random-action transitions by minimising ``‖c′_k − (c_k + g(o; w_k)ᵀa)‖²`` (eq. 3).
+:class:`LearnedConstraintModel` is that model; :class:`AnalyticConstraintModel`
+passes on a sensitivity the environment computes itself (our particle world writes
+``(group, "constraint_jacobian")``). Both are TensorDict modules that write
+``(group, "constraint_grad")`` ``[*, N, K, A]``, which is what
+:class:`~torchrl_safe_marl.safety.layer.SafetyLayer` reads.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+
+__all__ = ["AnalyticConstraintModel", "ConstraintModelConfig", "LearnedConstraintModel"]
+
+_ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "elu": nn.functional.elu}
+
+
+def _group_key(group: str, key: NestedKey | None, default: str) -> NestedKey:
+    return (group, default) if key is None else key
+
+
+@dataclass
+class ConstraintModelConfig:
+    """What rebuilds a :class:`LearnedConstraintModel`.
+
+    Args:
+        observation_dim: size ``O`` of an agent's observation.
+        action_dim: size ``A`` of an agent's action.
+        num_constraints: number ``K`` of constraints of an agent.
+        hidden: hidden units of each constraint's network (Dalal et al.: 10).
+        activation: ``"relu"`` (Dalal et al.), ``"tanh"`` or ``"elu"``.
+    """
+
+    observation_dim: int
+    action_dim: int
+    num_constraints: int
+    hidden: int = 10
+    activation: str = "relu"
+
+    def __post_init__(self) -> None:
+        for name in ("observation_dim", "action_dim", "num_constraints", "hidden"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"unknown activation {self.activation!r}; known: {sorted(_ACTIVATIONS)}"
+            )
+
+
+class LearnedConstraintModel(TensorDictModuleBase):
+    """``g(o; w_k)``: one one-hidden-layer network per constraint (Dalal et al. eq. 2).
+
+    The ``K`` networks ``o ↦ W2_k σ(W1_k o + b1_k) + b2_k ∈ R^A`` are evaluated together
+    as batched matrix products, so the model costs one small MLP. Observations are
+    standardised with a stored location and scale (:meth:`set_normalization`, part of
+    the ``state_dict``).
+
+    Args:
+        observation_dim: ``O``.
+        action_dim: ``A``.
+        num_constraints: ``K``.
+
+    Keyword Args:
+        hidden: hidden units per constraint (10 as in Dalal et al.).
+        activation: hidden activation, ``"relu"``, ``"tanh"`` or ``"elu"``.
+        group: the agents' group in the tensordict (``"agents"``; TorchRL's
+            ``PettingZooWrapper`` names MPE's group ``"agent"``).
+        observation_key: key read, ``(group, "observation")`` by default.
+        out_key: key written, ``(group, "constraint_grad")`` by default.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> model = LearnedConstraintModel(6, 2, 3)
+        >>> td = TensorDict({("agents", "observation"): torch.randn(4, 5, 6)}, [4])
+        >>> model(td)["agents", "constraint_grad"].shape
+        torch.Size([4, 5, 3, 2])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        num_constraints: int,
+        *,
+        hidden: int = 10,
+        activation: str = "relu",
+        group: str = "agents",
+        observation_key: NestedKey | None = None,
+        out_key: NestedKey | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = ConstraintModelConfig(
+            observation_dim, action_dim, num_constraints, hidden, activation
+        )
+        self.observation_key = _group_key(group, observation_key, "observation")
+        self.out_key = _group_key(group, out_key, "constraint_grad")
+        self.in_keys = [self.observation_key]
+        self.out_keys = [self.out_key]
+        k, o, h, a = num_constraints, observation_dim, hidden, action_dim
+        self.weight_in = nn.Parameter(torch.empty(k, o, h))  # [K, O, H]
+        self.bias_in = nn.Parameter(torch.empty(k, h))
+        self.weight_out = nn.Parameter(torch.empty(k, h, a))  # [K, H, A]
+        self.bias_out = nn.Parameter(torch.empty(k, a))
+        self.register_buffer("obs_loc", torch.zeros(o))
+        self.register_buffer("obs_scale", torch.ones(o))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """``nn.Linear``'s initialisation, ``U(−1/√fan_in, 1/√fan_in)``, per constraint."""
+        for weight, bias in ((self.weight_in, self.bias_in), (self.weight_out, self.bias_out)):
+            bound = 1.0 / math.sqrt(weight.shape[1])
+            nn.init.uniform_(weight, -bound, bound)
+            nn.init.uniform_(bias, -bound, bound)
+
+    @torch.no_grad()
+    def set_normalization(self, loc: Tensor, scale: Tensor) -> None:
+        """Standardise observations as ``(o − loc)/scale`` (zero scales count as one).
+
+        Args:
+            loc: ``[O]``.
+            scale: ``[O]``.
+        """
+        self.obs_loc.copy_(loc.reshape(-1).to(self.obs_loc))
+        scale = scale.reshape(-1).to(self.obs_scale)
+        self.obs_scale.copy_(torch.where(scale > 1e-8, scale, torch.ones_like(scale)))
+
+    def jacobian(self, observation: Tensor) -> Tensor:
+        """``g(o; w_k)`` for every constraint.
+
+        Args:
+            observation: ``[*, O]``.
+
+        Returns:
+            ``[*, K, A]``.
+        """
+        if observation.shape[-1] != self.config.observation_dim:
+            raise ValueError(
+                f"observation has shape {tuple(observation.shape)}, expected [*, O] with "
+                f"O = {self.config.observation_dim}"
+            )
+        lead, cfg = observation.shape[:-1], self.config
+        x = ((observation - self.obs_loc) / self.obs_scale).reshape(1, -1, cfg.observation_dim)
+        x = x.expand(cfg.num_constraints, -1, -1)  # [K, P, O]
+        hidden = torch.baddbmm(self.bias_in.unsqueeze(1), x, self.weight_in)  # [K, P, H]
+        hidden = _ACTIVATIONS[cfg.activation](hidden)
+        grad = torch.baddbmm(self.bias_out.unsqueeze(1), hidden, self.weight_out)  # [K, P, A]
+        return grad.transpose(0, 1).reshape(*lead, cfg.num_constraints, cfg.action_dim)
+
+    def predict(self, observation: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
+        """The linearized next constraint values ``c_k + g(o; w_k)ᵀa`` (eq. 2).
+
+        Args:
+            observation: ``[*, O]``.
+            constraint: ``[*, K]``.
+            action: ``[*, A]``.
+
+        Returns:
+            ``[*, K]``.
+        """
+        return constraint + (self.jacobian(observation) * action.unsqueeze(-2)).sum(-1)
+
+    def loss(
+        self,
+        observation: Tensor,
+        action: Tensor,
+        constraint: Tensor,
+        next_constraint: Tensor,
+        reduction: str = "mean",
+    ) -> Tensor:
+        """``‖c′_k − (c_k + g(o; w_k)ᵀa)‖²`` (Dalal et al. eq. 3).
+
+        Args:
+            observation: ``[*, O]``.
+            action: ``[*, A]``.
+            constraint: ``c``, ``[*, K]``.
+            next_constraint: ``c′``, ``[*, K]``.
+            reduction: ``"mean"`` (over samples and constraints), ``"sum"``, or
+                ``"none"`` (the squared errors ``[*, K]``).
+
+        Returns:
+            the loss.
+        """
+        error = (next_constraint - self.predict(observation, constraint, action)).square()
+        if reduction == "none":
+            return error
+        if reduction == "sum":
+            return error.sum()
+        if reduction == "mean":
+            return error.mean()
+        raise ValueError(f"unknown reduction {reduction!r}; known: 'mean', 'sum', 'none'")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_key, self.jacobian(tensordict.get(self.observation_key)))
+        return tensordict
+
+    def save(self, path: str | Path) -> None:
+        """Save the weights and the configuration that rebuilds the model."""
+        torch.save(
+            {
+                "config": asdict(self.config),
+                "keys": {"observation_key": self.observation_key, "out_key": self.out_key},
+                "state_dict": self.state_dict(),
+            },
+            path,
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, **key_overrides: NestedKey) -> LearnedConstraintModel:
+        """Rebuild a model saved with :meth:`save`.
+
+        Args:
+            path: the file.
+            **key_overrides: ``group=``, ``observation_key=`` or ``out_key=`` to read and
+                write other keys than the saved ones.
+        """
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+        config = payload["config"]
+        keys = dict(payload["keys"])
+        if "group" in key_overrides:
+            keys = {}
+        keys.update(key_overrides)
+        model = cls(
+            config["observation_dim"],
+            config["action_dim"],
+            config["num_constraints"],
+            hidden=config["hidden"],
+            activation=config["activation"],
+            **keys,
+        )
+        model.load_state_dict(payload["state_dict"])
+        return model
+
+
+class AnalyticConstraintModel(TensorDictModuleBase):
+    """The environment's own first-order sensitivity ``∂c_k(s')/∂a_i``.
+
+    Reads ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` (written by
+    :class:`~torchrl_safe_marl.envs.ParticleEnv` for its stopping-point constraints)
+    and writes it as ``(group, "constraint_grad")``, the key the safety layer reads.
+
+    Keyword Args:
+        group: the agents' group.
+        jacobian_key: key read, ``(group, "constraint_jacobian")`` by default.
+        out_key: key written, ``(group, "constraint_grad")`` by default.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("agents", "constraint_jacobian"): torch.ones(2, 3, 4, 2)}, [2])
+        >>> AnalyticConstraintModel()(td)["agents", "constraint_grad"].shape
+        torch.Size([2, 3, 4, 2])
+    """
+
+    def __init__(
+        self,
+        *,
+        group: str = "agents",
+        jacobian_key: NestedKey | None = None,
+        out_key: NestedKey | None = None,
+    ) -> None:
+        super().__init__()
+        self.jacobian_key = _group_key(group, jacobian_key, "constraint_jacobian")
+        self.out_key = _group_key(group, out_key, "constraint_grad")
+        self.in_keys = [self.jacobian_key]
+        self.out_keys = [self.out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        jacobian = tensordict.get(self.jacobian_key, None)
+        if jacobian is None:
+            raise KeyError(
+                f"{self.jacobian_key} not found: the analytic constraint model needs an env "
+                "that writes its constraint jacobian (use LearnedConstraintModel otherwise)"
+            )
+        tensordict.set(self.out_key, jacobian)
+        return tensordict
