@@ -152,3 +152,40 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
     table = report.main([str(tmp_path)])
     assert "| default | 2 |" in table  # the override shared by every run names no setting
     assert (tmp_path / "eval_episode_reward.png").is_file()
+
+
+def test_safety_layer_run_stores_executed_actions_and_logs_interventions(tmp_path: Path) -> None:
+    cfg = _compose([*TINY, "safety=layer", "logger=csv"], tmp_path)
+    stats = train(cfg)
+    assert torch.isfinite(torch.tensor(stats["episode_reward"]))
+    scalars = tmp_path / "csv" / "scalars" / "train"
+    assert (scalars / "intervention_rate.csv").is_file() and (scalars / "correction.csv").is_file()
+
+
+def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
+    from torchrl_safe_marl.training import builders
+
+    cfg = _compose(["safety=layer", "env.num_envs=8", "safety.margin=0.5"])
+    env = builders.build_env(cfg, seed=0)
+    actor = builders.build_actor(cfg, env)
+    policy = builders.build_policy(
+        actor, builders.build_exploration(cfg, env, actor), builders.build_safety(cfg, env)
+    )
+    rollout = env.rollout(10, policy)
+    executed, raw = rollout["agents", "action"], rollout["agents", "action_raw"]
+    moved = rollout["agents", "safety", "intervened"].squeeze(-1)
+    assert moved.any()
+    assert not torch.allclose(executed[moved], raw[moved])
+    # the env stepped with the executed action: its velocity change follows a*, not ã
+    velocity = rollout["agents", "velocity"]
+    next_velocity = rollout["next", "agents", "velocity"]
+    position = rollout["agents", "position"]
+    gaps = torch.cdist(position, position) + torch.eye(3) * 1e3
+    contact_free = gaps.min(-1).values > 0.35  # [B, T, N]: no contact force on the agent
+    expected = velocity * 0.75 + 5.0 * executed * 0.1
+    assert torch.allclose(next_velocity[contact_free], expected[contact_free], atol=1e-4)
+
+
+def test_analytic_safety_on_a_scenario_without_jacobian_names_the_scenario(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="'uav'"):
+        train(_compose([*TINY, "safety=layer", "env=uav"], tmp_path))

@@ -100,11 +100,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     env = builders.build_env(cfg, seed=options.seed, num_envs=options.episodes)
     group = builders.agents_of(env).group
     actor = builders.build_actor(cfg, env)
-    policy = builders.build_policy(actor, builders.build_exploration(cfg, env, actor))
+    safety = builders.build_safety(cfg, env)
+    policy = builders.build_policy(actor, builders.build_exploration(cfg, env, actor), safety)
     policy.load_state_dict(state["policy"])
     max_steps = cfg.env.max_steps
 
-    policies = {"checkpoint": actor, "random": random_policy(env)}
+    policies = {
+        "checkpoint": builders.build_eval_policy(actor, safety),
+        "random": random_policy(env),
+    }
     if cfg.env.scenario == "navigation":
         policies["scripted"] = NavigationController(
             cfg.env.get("n_landmarks") or cfg.env.n_agents, group=group

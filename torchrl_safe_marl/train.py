@@ -20,7 +20,7 @@ from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_safe_marl.training.config import validate
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
-from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of
+from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
 from torchrl_safe_marl.training.update import gradient_step
 
 
@@ -36,7 +36,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
     group = builders.agents_of(env).group
     actor = builders.build_actor(cfg, env)
     exploration = builders.build_exploration(cfg, env, actor)
-    policy = builders.build_policy(actor, exploration)
+    safety = builders.build_safety(cfg, env)
+    policy = builders.build_policy(actor, exploration, safety)
+    eval_policy = builders.build_eval_policy(actor, safety)
     loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
     optimizers = builders.build_optimizers(cfg, loss)
     counters = {"frames": 0, "updates": 0}
@@ -96,7 +98,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             if hasattr(exploration, "adapt"):
                 exploration.adapt(buffer.sample())
             collector.update_policy_weights_()
-        episodes = mean_of(completed_episodes(batch, group))
+        episodes = {**mean_of(completed_episodes(batch, group)), **safety_stats(batch, group)}
         elapsed = time.perf_counter() - start
         log_scalars(logger, "train", {**episodes, **train_stats}, counters["frames"])
         log_scalars(
@@ -110,7 +112,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             counters["frames"],
         )
         if counters["frames"] >= next_eval:
-            stats = evaluate(eval_env, actor, group, max_steps)
+            stats = evaluate(eval_env, eval_policy, group, max_steps)
             log_scalars(logger, "eval", stats, counters["frames"])
             next_eval += cfg.eval.interval_frames
         if counters["frames"] >= next_checkpoint:
@@ -123,7 +125,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
         progress.set_postfix({k: f"{v:.1f}" for k, v in postfix.items()})
     progress.close()
     collector.shutdown()
-    stats = evaluate(eval_env, actor, group, max_steps)
+    stats = evaluate(eval_env, eval_policy, group, max_steps)
     log_scalars(logger, "eval", stats, counters["frames"])
     path = checkpoint()
     print(

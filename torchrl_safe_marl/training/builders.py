@@ -23,6 +23,7 @@ from torchrl_safe_marl.envs import ParticleEnv, make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
 from torchrl_safe_marl.modules import make_actor, make_critic, make_exploration
 from torchrl_safe_marl.objectives import MADDPGLoss
+from torchrl_safe_marl.safety import AnalyticConstraintModel, SafetyLayer
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
@@ -121,11 +122,49 @@ def build_exploration(cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase
     )
 
 
+SAFETY_MODELS = ("analytic",)
+
+
+def build_safety(cfg: DictConfig, env: EnvBase) -> SafetyLayer | None:
+    """The safety layer of ``cfg.safety`` (``None`` when it is off)."""
+    if not cfg.safety.enabled:
+        return None
+    if cfg.safety.model not in SAFETY_MODELS:
+        raise ValueError(
+            f"safety.model={cfg.safety.model!r} is unknown; known: {list(SAFETY_MODELS)}"
+        )
+    agents = agents_of(env)
+    if (agents.group, "constraint_jacobian") not in env.observation_spec.keys(True):
+        raise ValueError(
+            f"safety.model=analytic needs the env's constraint_jacobian; scenario "
+            f"{cfg.env.scenario!r} has none (its actions act nonlinearly)"
+        )
+    return SafetyLayer(
+        AnalyticConstraintModel(group=agents.group),
+        group=agents.group,
+        solver=cfg.safety.solver,
+        soft=cfg.safety.soft,
+        rho=cfg.safety.rho,
+        thresholds=cfg.safety.thresholds,
+        margin=cfg.safety.margin,
+        action_spec=env.full_action_spec[agents.group, "action"],
+    )
+
+
 def build_policy(
-    actor: TensorDictModuleBase, exploration: TensorDictModuleBase
+    actor: TensorDictModuleBase,
+    exploration: TensorDictModuleBase,
+    safety: SafetyLayer | None = None,
 ) -> TensorDictSequential:
-    """The collection policy: actor, then exploration noise."""
-    return TensorDictSequential(actor, exploration)
+    """The collection policy: actor, exploration noise, then the safety layer if any."""
+    return TensorDictSequential(actor, exploration, *([safety] if safety is not None else []))
+
+
+def build_eval_policy(
+    actor: TensorDictModuleBase, safety: SafetyLayer | None
+) -> TensorDictModuleBase:
+    """The deterministic policy of evaluation: the actor, made safe by the layer if any."""
+    return actor if safety is None else TensorDictSequential(actor, safety)
 
 
 def build_critic(cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
@@ -174,8 +213,15 @@ def build_optimizers(cfg: DictConfig, loss: MADDPGLoss) -> dict[str, torch.optim
 def build_collector(
     cfg: DictConfig, env: EnvBase, policy: TensorDictModuleBase, frames_done: int
 ) -> Collector:
-    """TorchRL collector over the batched env, for the frames still to collect."""
+    """TorchRL collector over the batched env, for the frames still to collect.
+
+    The collector's uniformly random warm-up actions bypass the policy, and so the
+    safety layer in it: with the layer on, the warm-up frames are collected by the
+    noisy policy through the layer instead (training still waits for them).
+    """
     init_random = max(cfg.collector.init_random_frames - frames_done, 0)
+    if cfg.safety.enabled:
+        init_random = 0
     return Collector(
         env,
         policy,

@@ -52,6 +52,23 @@ def first_episodes(rollout: TensorDictBase, group: str) -> dict[str, torch.Tenso
     return episode_summaries(rollout, group, first)
 
 
+def safety_stats(batch: TensorDictBase, group: str) -> dict[str, float]:
+    """Safety-layer measures of a collected batch (empty without a layer).
+
+    ``intervention_rate``: share of agent-steps whose action the layer moved;
+    ``correction``: mean ‖a* − ã‖; ``infeasible``: share of agent-steps left with a
+    linearized violation (the constraints could not all be met).
+    """
+    safety = batch.get((group, "safety"), None)
+    if safety is None:
+        return {}
+    return {
+        "intervention_rate": safety.get("intervened").float().mean().item(),
+        "correction": safety.get("correction").mean().item(),
+        "infeasible": (safety.get("violation") > 1e-4).float().mean().item(),
+    }
+
+
 def mean_of(summaries: dict[str, torch.Tensor]) -> dict[str, float]:
     """Means over episodes (empty when no episode ended)."""
     if summaries["length"].numel() == 0:
