@@ -5,12 +5,26 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 
+from torchrl_safe_marl.envs import ParticleEnv
 from torchrl_safe_marl.safety import (
     AnalyticConstraintModel,
     ConstraintModelConfig,
     LearnedConstraintModel,
+    SafetyLayer,
+    SafetyTransform,
 )
+from torchrl_safe_marl.safety.pretrain import collect_transitions, fit_constraint_model
+
+
+@pytest.fixture(autouse=True)
+def single_thread():
+    """Small tensors run an order of magnitude faster on one intra-op thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def test_learned_model_writes_one_gradient_per_agent_and_constraint():
@@ -126,3 +140,94 @@ def test_both_models_write_the_same_key_for_a_group():
     analytic = AnalyticConstraintModel(group="agent")
     assert learned.out_keys == analytic.out_keys == [("agent", "constraint_grad")]
     assert analytic.in_keys == [("agent", "constraint_jacobian")]
+
+
+# --------------------------------------------------------------------------- pretrain
+
+
+@pytest.fixture(scope="module")
+def navigation_data():
+    env = ParticleEnv("navigation", num_envs=16, n_agents=3, seed=0)
+    return collect_transitions(env, num_episodes=96, seed=0)
+
+
+def test_collect_transitions_flattens_every_agent_step(navigation_data):
+    data = navigation_data
+    assert data.shape == (6 * 16 * 25 * 3,)  # rollouts · worlds · steps · agents
+    assert data["observation"].shape[-1] == 18
+    assert data["action"].shape == (data.shape[0], 2)
+    assert data["constraint"].shape == data["next_constraint"].shape == (data.shape[0], 2)
+    assert data["jacobian"].shape == (data.shape[0], 2, 2)
+    assert data["valid"].dtype == torch.bool
+    assert data["valid"].float().mean() > 0.8
+    assert (data["action"].abs() <= 1).all()
+
+
+def test_collect_transitions_pairs_each_constraint_with_its_partners_action():
+    env = ParticleEnv("navigation", num_envs=2, n_agents=3, seed=1)
+    data = collect_transitions(env, num_episodes=2, steps_per_episode=3, seed=1)
+    action = data["action"].view(2, 3, 3, 2)  # [worlds, steps, agents, A]
+    partner_action = data["partner_action"].view(2, 3, 3, 2, 2)  # [.., agents, K, A]
+    for agent in range(3):
+        others = [j for j in range(3) if j != agent]
+        for k in range(2):
+            seen = partner_action[0, 0, agent, k]
+            assert any(torch.equal(seen, action[0, 0, j]) for j in others)
+
+
+def test_collect_transitions_is_reproducible_and_leaves_the_global_rng_alone():
+    env = ParticleEnv("navigation", num_envs=4, n_agents=2, seed=0)
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    first = collect_transitions(env, num_episodes=4, seed=5)
+    assert torch.equal(torch.get_rng_state(), state)
+    second = collect_transitions(env, num_episodes=4, seed=5)
+    assert torch.equal(first["action"], second["action"])
+
+
+def test_fit_constraint_model_predicts_the_navigation_constraints(navigation_data):
+    model, report = fit_constraint_model(None, data=navigation_data, epochs=20, lr=3e-3)
+    assert isinstance(model, LearnedConstraintModel)
+    assert report.coupled
+    assert len(report.heldout_r2) == len(report.heldout_mse) == 2
+    assert min(report.heldout_r2) > 0.9  # of c′
+    assert all(m < b for m, b in zip(report.heldout_mse, report.baseline_mse, strict=True))
+    # the first-order fit explains part of the change, no more than the exact jacobian
+    for learned, exact in zip(report.heldout_r2_change, report.analytic_r2_change, strict=True):
+        assert 0.2 < learned <= exact + 0.02
+    assert report.train_loss[-1] < report.train_loss[0]
+    assert "r2_next" in report.summary()
+
+
+def test_fit_constraint_model_collects_its_own_data_from_an_env():
+    env = ParticleEnv("navigation", num_envs=8, n_agents=3, seed=0)
+    model, report = fit_constraint_model(env, num_episodes=16, epochs=2, seed=3)
+    assert report.num_train + report.num_heldout == 2 * 8 * 25 * 3
+    assert model.config.hidden == 10
+    assert model.in_keys == [("agents", "observation")]
+
+
+def test_fit_constraint_model_fits_own_action_model_without_partners(navigation_data):
+    data = navigation_data.exclude("partner_action", "valid")
+    _, report = fit_constraint_model(None, data=data, epochs=5, lr=3e-3)
+    assert not report.coupled
+    assert min(report.heldout_r2) > 0.8
+    with pytest.raises(ValueError, match="partner"):
+        fit_constraint_model(None, data=data, coupled=True)
+
+
+def test_fitted_model_in_a_safety_transform_reduces_collisions(navigation_data):
+    def collisions(env):
+        torch.manual_seed(0)
+        env.set_seed(0)
+        rollout = env.rollout(100, break_when_any_done=False)
+        return rollout["next", "agents", "info", "collisions"].sum().item()
+
+    model, _ = fit_constraint_model(None, data=navigation_data, epochs=20, lr=3e-3)
+    plain = collisions(ParticleEnv("navigation", num_envs=8, n_agents=3))
+    layer = SafetyLayer(model, solver="joint", margin=0.05)
+    safe = collisions(
+        TransformedEnv(ParticleEnv("navigation", num_envs=8, n_agents=3), SafetyTransform(layer))
+    )
+    assert plain > 0
+    assert safe < 0.6 * plain

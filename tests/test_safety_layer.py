@@ -27,6 +27,15 @@ from torchrl_safe_marl.safety import (
 SOFT_TOL = 1e-4
 
 
+@pytest.fixture(autouse=True)
+def single_thread():
+    """Small tensors run an order of magnitude faster on one intra-op thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def navigation(num_envs: int = 8, n_agents: int = 3, seed: int = 0) -> ParticleEnv:
     return ParticleEnv("navigation", num_envs=num_envs, n_agents=n_agents, seed=seed)
 

@@ -6,6 +6,7 @@ from torchrl_safe_marl.safety.constraint_model import (
     LearnedConstraintModel,
 )
 from torchrl_safe_marl.safety.layer import SOLVERS, SafetyLayer, SafetyTransform
+from torchrl_safe_marl.safety.pretrain import FitReport, collect_transitions, fit_constraint_model
 from torchrl_safe_marl.safety.projection import (
     ProjectionResult,
     closed_form_projection,
@@ -19,11 +20,14 @@ __all__ = [
     "SOLVERS",
     "AnalyticConstraintModel",
     "ConstraintModelConfig",
+    "FitReport",
     "LearnedConstraintModel",
     "ProjectionResult",
     "SafetyLayer",
     "SafetyTransform",
     "closed_form_projection",
+    "collect_transitions",
+    "fit_constraint_model",
     "joint_constraint_matrix",
     "joint_projection",
     "qp_projection",

@@ -162,18 +162,34 @@ class LearnedConstraintModel(TensorDictModuleBase):
         grad = torch.baddbmm(self.bias_out.unsqueeze(1), hidden, self.weight_out)  # [K, P, A]
         return grad.transpose(0, 1).reshape(*lead, cfg.num_constraints, cfg.action_dim)
 
-    def predict(self, observation: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
+    def predict(
+        self,
+        observation: Tensor,
+        constraint: Tensor,
+        action: Tensor,
+        partner_action: Tensor | None = None,
+    ) -> Tensor:
         """The linearized next constraint values ``c_k + g(o; w_k)ᵀa`` (eq. 2).
+
+        With ``partner_action`` (the action of the agent each constraint couples to,
+        zero where there is none) the pair model ``c_k + g(o; w_k)ᵀ(a − a_partner)`` is
+        used instead: a pair distance's sensitivity to the partner's action is the
+        negated one, the convention of
+        :func:`~torchrl_safe_marl.safety.projection.joint_projection`.
 
         Args:
             observation: ``[*, O]``.
             constraint: ``[*, K]``.
             action: ``[*, A]``.
+            partner_action: ``[*, K, A]`` or ``None``.
 
         Returns:
             ``[*, K]``.
         """
-        return constraint + (self.jacobian(observation) * action.unsqueeze(-2)).sum(-1)
+        relative = action.unsqueeze(-2)
+        if partner_action is not None:
+            relative = relative - partner_action
+        return constraint + (self.jacobian(observation) * relative).sum(-1)
 
     def loss(
         self,
@@ -182,6 +198,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         constraint: Tensor,
         next_constraint: Tensor,
         reduction: str = "mean",
+        partner_action: Tensor | None = None,
     ) -> Tensor:
         """``‖c′_k − (c_k + g(o; w_k)ᵀa)‖²`` (Dalal et al. eq. 3).
 
@@ -192,11 +209,13 @@ class LearnedConstraintModel(TensorDictModuleBase):
             next_constraint: ``c′``, ``[*, K]``.
             reduction: ``"mean"`` (over samples and constraints), ``"sum"``, or
                 ``"none"`` (the squared errors ``[*, K]``).
+            partner_action: ``[*, K, A]``, see :meth:`predict`.
 
         Returns:
             the loss.
         """
-        error = (next_constraint - self.predict(observation, constraint, action)).square()
+        prediction = self.predict(observation, constraint, action, partner_action)
+        error = (next_constraint - prediction).square()
         if reduction == "none":
             return error
         if reduction == "sum":
