@@ -186,6 +186,14 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
     assert torch.allclose(next_velocity[contact_free], expected[contact_free], atol=1e-4)
 
 
+def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path: Path) -> None:
+    pretrain = ["safety.pretrain.episodes=40", "safety.pretrain.epochs=2"]
+    train(_compose([*TINY, "safety=layer", "safety.model=learned", "env=uav", *pretrain], tmp_path))
+    assert (tmp_path / "constraint_model.pt").is_file()
+    results = evaluate.main([f"checkpoint={tmp_path}", "episodes=3", "plots=0"])
+    assert torch.isfinite(torch.tensor(results["checkpoint"]["episode_reward"]))
+
+
 def test_analytic_safety_on_a_scenario_without_jacobian_names_the_scenario(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="'uav'"):
         train(_compose([*TINY, "safety=layer", "env=uav"], tmp_path))

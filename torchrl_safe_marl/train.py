@@ -36,7 +36,16 @@ def train(cfg: DictConfig) -> dict[str, float]:
     group = builders.agents_of(env).group
     actor = builders.build_actor(cfg, env)
     exploration = builders.build_exploration(cfg, env, actor)
-    safety = builders.build_safety(cfg, env)
+    safety = None
+    if cfg.safety.enabled:
+        model, fit = builders.build_constraint_model(cfg, env, fit=not cfg.resume)
+        if fit is not None:
+            model.save(run_dir / "constraint_model.pt")
+            print(
+                "constraint model fit (held-out R² per constraint):",
+                [round(r, 3) for r in fit.heldout_r2],
+            )
+        safety = builders.build_safety(cfg, env, model)
     policy = builders.build_policy(actor, exploration, safety)
     eval_policy = builders.build_eval_policy(actor, safety)
     loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
@@ -50,6 +59,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
             optimizer.load_state_dict(state["optimizers"][name])
         counters.update(state["counters"])
     logger = build_logger(cfg, run_dir)
+    if cfg.safety.enabled and fit is not None:
+        for k, (mse, r2) in enumerate(zip(fit.heldout_mse, fit.heldout_r2)):
+            log_scalars(logger, "safety_fit", {f"mse_{k}": mse, f"r2_{k}": r2}, 0)
     buffer = builders.build_replay_buffer(cfg)
     collector = builders.build_collector(cfg, env, policy, counters["frames"])
     checkpoint_dir = run_dir / "checkpoints"

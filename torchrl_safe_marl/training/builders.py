@@ -23,7 +23,8 @@ from torchrl_safe_marl.envs import ParticleEnv, make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
 from torchrl_safe_marl.modules import make_actor, make_critic, make_exploration
 from torchrl_safe_marl.objectives import MADDPGLoss
-from torchrl_safe_marl.safety import AnalyticConstraintModel, SafetyLayer
+from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
+from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
@@ -122,25 +123,68 @@ def build_exploration(cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase
     )
 
 
-SAFETY_MODELS = ("analytic",)
+SAFETY_MODELS = ("analytic", "learned")
 
 
-def build_safety(cfg: DictConfig, env: EnvBase) -> SafetyLayer | None:
-    """The safety layer of ``cfg.safety`` (``None`` when it is off)."""
-    if not cfg.safety.enabled:
-        return None
+def build_constraint_model(
+    cfg: DictConfig, env: EnvBase, fit: bool
+) -> tuple[TensorDictModuleBase, FitReport | None]:
+    """The constraint model of ``cfg.safety.model``.
+
+    ``analytic`` reads the env's ``constraint_jacobian``. ``learned`` is Dalal et al.'s
+    g(o; w_k): loaded from ``cfg.safety.pretrain.load`` if given, otherwise, when
+    ``fit`` is set, fitted on random-action episodes of ``env`` (step 1 of Safe-MADDPG),
+    else built untrained (its weights then come from a checkpoint).
+    """
+    agents = agents_of(env)
     if cfg.safety.model not in SAFETY_MODELS:
         raise ValueError(
             f"safety.model={cfg.safety.model!r} is unknown; known: {list(SAFETY_MODELS)}"
         )
-    agents = agents_of(env)
-    if (agents.group, "constraint_jacobian") not in env.observation_spec.keys(True):
-        raise ValueError(
-            f"safety.model=analytic needs the env's constraint_jacobian; scenario "
-            f"{cfg.env.scenario!r} has none (its actions act nonlinearly)"
+    if cfg.safety.model == "analytic":
+        if (agents.group, "constraint_jacobian") not in env.observation_spec.keys(True):
+            raise ValueError(
+                f"safety.model=analytic needs the env's constraint_jacobian; scenario "
+                f"{cfg.env.scenario!r} has none (its actions act nonlinearly): use safety.model=learned"
+            )
+        return AnalyticConstraintModel(group=agents.group), None
+    pretrain = cfg.safety.pretrain
+    if pretrain.load:
+        return LearnedConstraintModel.load(pretrain.load), None
+    if not fit:
+        n_constraints = env.observation_spec[agents.group, "constraint"].shape[-1]
+        model = LearnedConstraintModel(
+            agents.observation_dim,
+            agents.action_dim,
+            n_constraints,
+            hidden=pretrain.hidden,
+            group=agents.group,
         )
+        return model, None
+    return fit_constraint_model(
+        base_env(env),
+        num_episodes=pretrain.episodes,
+        hidden=pretrain.hidden,
+        epochs=pretrain.epochs,
+        batch_size=pretrain.batch_size,
+        lr=pretrain.lr,
+        seed=cfg.seed,
+        group=agents.group,
+        coupled=False,
+    )
+
+
+def build_safety(
+    cfg: DictConfig, env: EnvBase, model: TensorDictModuleBase | None = None
+) -> SafetyLayer | None:
+    """The safety layer of ``cfg.safety`` (``None`` when it is off)."""
+    if not cfg.safety.enabled:
+        return None
+    agents = agents_of(env)
+    if model is None:
+        model, _ = build_constraint_model(cfg, env, fit=False)
     return SafetyLayer(
-        AnalyticConstraintModel(group=agents.group),
+        model,
         group=agents.group,
         solver=cfg.safety.solver,
         soft=cfg.safety.soft,
