@@ -79,3 +79,27 @@ def test_worlds_of_a_batch_are_independent() -> None:
         world.step(force)
         single.step(np.concatenate([force[:1], np.zeros((3, 3, 2))]))
     np.testing.assert_allclose(world.pos[0], single.pos[0])
+
+
+def test_contact_forces_follow_mpe2_pairwise_formula() -> None:
+    """mpe2 get_collision_force for every movable collider, summed over its partners."""
+    # agents 0-2 (agent 1 does not collide), a landmark, two obstacles; 3-D
+    spec = EntitySpec.build(
+        [0.15, 0.1, 0.2, 0.05, 0.3, 0.25],
+        movable=[True, True, True, False, False, False],
+        collide=[True, False, True, False, True, True],
+    )
+    world = World(num_envs=5, n_agents=3, entities=spec, dim_p=3)
+    world.pos[:] = np.random.default_rng(3).uniform(-0.4, 0.4, world.pos.shape)
+    expected = np.zeros((5, 3, 3))
+    k, size = world.contact_margin, spec.size
+    for a in (0, 2):
+        for b in (0, 2, 4, 5):
+            if a == b:
+                continue
+            delta = world.pos[:, a] - world.pos[:, b]  # [B, D]
+            dist = np.linalg.norm(delta, axis=-1, keepdims=True)
+            penetration = np.logaddexp(0, -(dist - size[a] - size[b]) / k) * k
+            expected[:, a] += world.contact_force * delta / dist * penetration
+    np.testing.assert_allclose(world.contact_forces(), expected, rtol=1e-12, atol=1e-12)
+    assert np.abs(expected).max() > 1.0  # the entities do overlap

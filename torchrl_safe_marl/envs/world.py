@@ -82,6 +82,9 @@ class World:
         contact_force: contact stiffness (mpe2: 1e2).
         contact_margin: softness of the contact (mpe2: 1e-3).
 
+    ``pos`` and ``vel`` are ``[B, E, D]`` arrays laid out batch-last in memory (views
+    of ``[E, D, B]`` storage), which makes numpy's loops long on small worlds.
+
     Examples:
         >>> import numpy as np
         >>> spec = EntitySpec.build([0.15, 0.15], [True, True], [True, True])
@@ -99,25 +102,39 @@ class World:
     damping: float = 0.25
     contact_force: float = 1e2
     contact_margin: float = 1e-3
-    pos: np.ndarray = field(init=False)  # [B, E, D]
-    vel: np.ndarray = field(init=False)  # [B, E, D]
+    pos: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
+    vel: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
 
     def __post_init__(self) -> None:
         n_entities = len(self.entities.size)
         if self.n_agents > n_entities:
             raise ValueError(f"n_agents={self.n_agents} exceeds the {n_entities} entities")
-        self.pos = np.zeros((self.num_envs, n_entities, self.dim_p))
-        self.vel = np.zeros((self.num_envs, n_entities, self.dim_p))
+        # [B, E, D] views of batch-last storage [E, D, B]: numpy's elementwise loops then
+        # run along the batch instead of along the 2 or 3 coordinates.
+        self.pos = np.zeros((n_entities, self.dim_p, self.num_envs)).transpose(2, 0, 1)
+        self.vel = np.zeros((n_entities, self.dim_p, self.num_envs)).transpose(2, 0, 1)
         self._movable_idx = np.flatnonzero(self.entities.movable)
+        self._movable = as_slice(self._movable_idx)
+        # The control forces act on the movable agents: rows of the movable entities.
+        is_agent = self._movable_idx < self.n_agents
+        self._agents_in_movable = as_slice(np.flatnonzero(is_agent))
+        self._movable_agents = as_slice(self._movable_idx[is_agent])
+        movable = self._movable_idx
+        self._mass = self.entities.mass[movable, None]  # [M, 1]
+        self._max_speed = self.entities.max_speed[movable]  # [M]
+        self._speed_limited = bool(np.isfinite(self._max_speed).any())
         # Contact forces act between colliding entities only: on the movable colliders
         # (rows) from every collider (columns), no self-contact.
         colliders = np.flatnonzero(self.entities.collide)
         self._contact_rows = np.intersect1d(self._movable_idx, colliders)
         self._contact_cols = colliders
+        self._rows, self._cols = as_slice(self._contact_rows), as_slice(colliders)
         self._contact_rows_in_movable = np.searchsorted(self._movable_idx, self._contact_rows)
-        self._not_self = self._contact_rows[:, None] != colliders[None, :]  # [R, C]
+        self._rows_are_movable = len(self._contact_rows) == len(movable)
+        # Pair quantities in the layout [C, R] (columns first) of the contact sums.
+        self._not_self = (self._contact_rows[None, :] != colliders[:, None]).astype(np.float64)
         size = self.entities.size
-        self._pair_radius = size[self._contact_rows, None] + size[None, colliders]  # [R, C]
+        self._pair_radius = size[None, self._contact_rows] + size[colliders, None]  # [C, R]
         self._memo: dict[str, np.ndarray] = {}
 
     def memo(self, key: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
@@ -155,37 +172,69 @@ class World:
         Follows ``World.get_collision_force`` in mpe2: the force on ``a`` from ``b`` is
         ``contact_force · (p_a − p_b)/‖p_a − p_b‖ · k·log(1 + exp(−(‖p_a − p_b‖ − r_a − r_b)/k))``.
         """
-        force = np.zeros((self.num_envs, len(self._movable_idx), self.dim_p))
+        num_envs, dim_p = self.num_envs, self.dim_p
         if len(self._contact_rows) == 0 or len(self._contact_cols) < 2:
-            return force
-        delta = self.pos[:, self._contact_rows, None, :] - self.pos[:, None, self._contact_cols, :]
-        dist = np.sqrt(np.einsum("brcd,brcd->brc", delta, delta))  # [B, R, C]
+            return np.zeros((num_envs, len(self._movable_idx), dim_p))
+        p_rows, p_cols = self.pos[:, self._rows], self.pos[:, self._cols]  # [B, R, D], [B, C, D]
+        # p_a − p_b one coordinate at a time, D × [B, C, R]: numpy then sums over the
+        # partners b (axis 1) in their order, as mpe2 (and the einsum this replaced) did.
+        delta = [p_rows[:, None, :, d] - p_cols[:, :, None, d] for d in range(dim_p)]
+        dist = np.sqrt(squared_norm(delta))  # [B, C, R]
         k = self.contact_margin
         penetration = np.logaddexp(0.0, -(dist - self._pair_radius) / k) * k
         magnitude = self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE)
         magnitude *= self._not_self
-        force[:, self._contact_rows_in_movable] = np.einsum("brc,brcd->brd", magnitude, delta)
+        contact = np.stack([(magnitude * offset).sum(axis=1) for offset in delta], -1)  # [B, R, D]
+        if self._rows_are_movable:
+            return contact
+        force = np.zeros((num_envs, len(self._movable_idx), dim_p))
+        force[:, self._contact_rows_in_movable] = contact
         return force
 
     def step(self, agent_force: np.ndarray) -> None:
         """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``."""
         self.state_changed()
-        force = np.zeros_like(self.pos)  # [B, E, D]
-        force[:, : self.n_agents] = agent_force
-        force[:, self._movable_idx] += self.contact_forces()
-        movable = self._movable_idx
+        force = self.contact_forces()  # [B, M, D], a new array
+        force[:, self._agents_in_movable] += np.asarray(agent_force)[:, self._movable_agents]
+        movable = self._movable
         # mpe2 core.World.integrate_state: position with the old velocity, then velocity.
         self.pos[:, movable] += self.vel[:, movable] * self.dt
         vel = self.vel[:, movable] * (1.0 - self.damping)
-        vel += force[:, movable] / self.entities.mass[movable, None] * self.dt
-        max_speed = self.entities.max_speed[movable]  # [M]
-        if np.isfinite(max_speed).any():
-            speed = np.linalg.norm(vel, axis=-1)  # [B, M]
+        vel += force / self._mass * self.dt
+        if self._speed_limited:
+            speed = np.sqrt(
+                squared_norm([vel[..., d] for d in range(self.dim_p)], like_einsum=False)
+            )
+            max_speed = self._max_speed  # [M]
             scale = np.where(speed > max_speed, max_speed / np.maximum(speed, _MIN_DISTANCE), 1.0)
             vel *= scale[..., None]
         self.vel[:, movable] = vel
 
     def distances(self, rows: slice | np.ndarray, cols: slice | np.ndarray) -> np.ndarray:
         """Euclidean distances between entity sets, ``[B, |rows|, |cols|]``."""
-        delta = self.pos[:, rows, None, :] - self.pos[:, None, cols, :]
-        return np.sqrt(np.einsum("bijd,bijd->bij", delta, delta))
+        p_rows, p_cols = self.pos[:, rows], self.pos[:, cols]
+        delta = [p_rows[:, :, None, d] - p_cols[:, None, :, d] for d in range(self.dim_p)]
+        return np.sqrt(squared_norm(delta))
+
+
+def squared_norm(components: list[np.ndarray], like_einsum: bool = True) -> np.ndarray:
+    """``Σ_d x_d²`` of vectors given one coordinate array ``x_d`` each (a new array).
+
+    Adds the squares in the order of the reductions it replaced, so that results stay
+    the same to the last bit: numpy's ``einsum`` over a last axis of three
+    (``like_einsum=True``) adds ``(x² + z²) + y²``, ``np.linalg.norm`` adds in order.
+    """
+    order = list(range(len(components)))
+    if like_einsum and len(order) == 3:
+        order = [0, 2, 1]
+    total = components[order[0]] * components[order[0]]
+    for d in order[1:]:
+        total += components[d] * components[d]
+    return total
+
+
+def as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """Consecutive indices as a slice (indexing by it gives views), others unchanged."""
+    if len(indices) and (np.diff(indices) == 1).all():
+        return slice(int(indices[0]), int(indices[-1]) + 1)
+    return indices
