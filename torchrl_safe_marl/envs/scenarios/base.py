@@ -82,10 +82,22 @@ class Scenario(ABC):
         """Control force ``[B, N, D]`` for actions ``[B, N, A]`` in ``[-1, 1]``."""
         return self.accel * action
 
+    def force_gain(self, world: World) -> float | np.ndarray | None:
+        """The gain ``g`` of a force ``F = g·a`` (a scalar or per agent ``[N]``).
+
+        ``None`` where the force is not a multiple of the action; a subclass whose
+        :meth:`action_force` is not ``g·a`` overrides this (and, for another linear
+        force, :meth:`force_jacobian`).
+        """
+        return self.accel
+
     def force_jacobian(self, world: World) -> np.ndarray | None:
         """``∂force/∂action`` ``[B, N, D, A]``, or ``None`` if the force is not linear."""
-        eye = np.eye(self.dim_p, self.action_dim)
-        return np.broadcast_to(self.accel * eye, (world.num_envs, self.n_agents, *eye.shape))
+        gain = self.force_gain(world)
+        if gain is None:
+            return None
+        jacobian = np.asarray(gain)[..., None, None] * np.eye(self.dim_p, self.action_dim)
+        return np.broadcast_to(jacobian, (world.num_envs, self.n_agents, *jacobian.shape[-2:]))
 
     def after_step(self, world: World) -> None:  # noqa: B027 - optional hook
         """Hook run after each physics step, before observation and reward."""

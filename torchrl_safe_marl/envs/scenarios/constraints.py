@@ -19,12 +19,13 @@ and the partner's sensitivity is the negated row. The same holds for obstacles
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import Constraints
-from torchrl_safe_marl.envs.world import World
+from torchrl_safe_marl.envs.world import World, as_slice, squared_norm
 
 _EPS = 1e-9
 ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero sensitivity
@@ -48,13 +49,22 @@ def neighbour_count(name: str, requested: int | None, available: int) -> int:
 
 
 def stopping_points(world: World) -> np.ndarray:
-    """Where each entity would coast to rest with no force, ``[B, E, D]``."""
-    return world.pos + world.vel * (world.dt / world.damping)
+    """Where each entity would coast to rest with no force, ``[B, E, D]`` (memoised)."""
+    return world.memo("stopping_points", lambda: world.pos + world.vel * (world.dt / world.damping))
+
+
+@functools.cache
+def _wall_normals(dim_p: int) -> np.ndarray:
+    """Outward normals of the walls ``+x, −x, +y, −y, …``, ``[2·D, D]``."""
+    eye = np.eye(dim_p)
+    walls = np.stack([sign * eye[d] for d in range(dim_p) for sign in (1.0, -1.0)])
+    walls.flags.writeable = False
+    return walls
 
 
 def collision_constraints(
     world: World,
-    force_jacobian: np.ndarray | None,
+    force_jacobian: np.ndarray | float | None,
     n_agent_neighbors: int,
     obstacle_idx: np.ndarray | None = None,
     n_obstacle_neighbors: int = 0,
@@ -66,7 +76,10 @@ def collision_constraints(
 
     Args:
         world: the batched world; agents are entities ``0 .. N-1``.
-        force_jacobian: ``∂F/∂a`` ``[B, N, D, A]`` or ``None`` (no analytic jacobian).
+        force_jacobian: ``∂F/∂a`` ``[B, N, D, A]``; or, for a force ``F = g·a``, its
+            gain ``g`` (a scalar or ``[N]``, :meth:`.Scenario.force_gain`), which gives
+            the same jacobian without the matrix product; or ``None`` (no analytic
+            jacobian).
         n_agent_neighbors: number of nearest other agents constrained against.
         obstacle_idx: entity indices of the obstacles, ``[M]``.
         n_obstacle_neighbors: number of nearest obstacles constrained against.
@@ -82,69 +95,90 @@ def collision_constraints(
         (+ 2·D)`` columns, ordered: agents (nearest first), obstacles (nearest
         first), walls (``+x, −x, +y, −y, …``).
     """
-    n_agents, num_envs = world.n_agents, world.num_envs
+    n_agents, num_envs, dim_p = world.n_agents, world.num_envs, world.dim_p
     obstacle_idx = np.zeros(0, dtype=int) if obstacle_idx is None else np.asarray(obstacle_idx)
-    if not 0 <= n_agent_neighbors <= n_agents - 1:
-        raise ValueError(
-            f"n_agent_neighbors={n_agent_neighbors} must be in [0, n_agents-1={n_agents - 1}]"
-        )
-    if not 0 <= n_obstacle_neighbors <= len(obstacle_idx):
-        raise ValueError(
-            f"n_obstacle_neighbors={n_obstacle_neighbors} must be in [0, {len(obstacle_idx)}]"
-        )
-    allowed = ~np.eye(n_agents, dtype=bool)  # [N, N]
-    if agent_pairs is not None:
-        allowed &= np.asarray(agent_pairs, dtype=bool)
+    neighbour_count("n_agent_neighbors", n_agent_neighbors, n_agents - 1)
+    neighbour_count("n_obstacle_neighbors", n_obstacle_neighbors, len(obstacle_idx))
     q = stopping_points(world)  # [B, E, D]
     q_agents = q[:, :n_agents]  # [B, N, D]
     radius = world.entities.size
-    # ∂q'/∂a = dt²/(m·d) · ∂F/∂a, [B, N, D, A]
-    dq_da = None
-    if force_jacobian is not None:
-        gain = world.dt**2 / (world.entities.mass[:n_agents] * world.damping)  # [N]
+    # ∂q'/∂a = dt²/(m·d) · ∂F/∂a: [B, N, D, A], or for F = g·a the scalar factor [N]
+    gain = world.dt**2 / (world.entities.mass[:n_agents] * world.damping)  # [N]
+    dq_da = dq_gain = None
+    if force_jacobian is not None and np.ndim(force_jacobian) <= 1:
+        dq_gain = gain * force_jacobian  # [N]
+    elif force_jacobian is not None:
         dq_da = gain[None, :, None, None] * force_jacobian
 
     values, directions, partners = [], [], []
 
-    def add_pairs(others: np.ndarray, count: int, is_agent: bool) -> None:
+    def add_pairs(others: np.ndarray, count: int, allowed: np.ndarray | None) -> None:
         if count == 0:
             return
-        delta = q_agents[:, :, None, :] - q[:, None, others, :]  # [B, N, M, D]
-        dist = np.sqrt(np.einsum("bnmd,bnmd->bnm", delta, delta))  # [B, N, M]
-        if is_agent:
-            dist = np.where(allowed, dist, np.inf)  # no self-pairs, no excluded pairs
+        n_others = len(others)
+        q_others = q[:, as_slice(others)]  # [B, M, D]
+        # q_i − q_o one coordinate at a time, D × [B, N, M] (cheaper than one [B, N, M, D])
+        offsets = [q_agents[:, :, None, d] - q_others[:, None, :, d] for d in range(dim_p)]
+        dist = np.sqrt(squared_norm(offsets))  # [B, N, M]
+        if allowed is not None:
+            dist[:, ~allowed] = np.inf  # no self-pairs, no excluded pairs
         nearest = np.argsort(dist, axis=-1)[..., :count]  # [B, N, count]
-        near_dist = np.take_along_axis(dist, nearest, axis=-1)
-        near_delta = np.take_along_axis(delta, nearest[..., None], axis=2)  # [B, N, count, D]
-        clearance = radius[:n_agents, None] + radius[others][nearest] + margin
-        absent = np.isinf(near_dist)  # [B, N, count]
-        values.append(np.where(absent, ABSENT_VALUE, clearance - near_dist))
-        direction = -near_delta / np.maximum(near_dist, _EPS)[..., None]  # ∂c/∂q_i
-        directions.append(np.where(absent[..., None], 0.0, direction))
-        partner = others[nearest] if is_agent else np.full_like(nearest, -1)
-        partners.append(np.where(absent, -1, partner))
+        # The nearest partners' offsets and distances, recomputed from their gathered
+        # positions (the same numbers; a flat take is cheaper than fancy indexing).
+        in_batch = nearest + (np.arange(num_envs) * n_others)[:, None, None]
+        near_offset = [
+            q_agents[:, :, None, d] - np.take(q_others[..., d], in_batch) for d in range(dim_p)
+        ]
+        near_dist = np.sqrt(squared_norm(near_offset))  # [B, N, count]
+        clearance = radius[:n_agents, None] + np.take(radius[others], nearest) + margin
+        value = clearance - near_dist
+        scale = np.maximum(near_dist, _EPS)
+        direction = np.stack([-offset / scale for offset in near_offset], axis=-1)  # ∂c/∂q_i
+        if allowed is None:
+            partners.append(np.full_like(nearest, -1))
+        elif allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
+            partners.append(np.take(others, nearest))
+        else:
+            absent = ~np.take(allowed, nearest + (np.arange(n_agents) * n_agents)[:, None])
+            value = np.where(absent, ABSENT_VALUE, value)
+            direction = np.where(absent[..., None], 0.0, direction)
+            partners.append(np.where(absent, -1, np.take(others, nearest)))
+        values.append(value)
+        directions.append(direction)
 
-    add_pairs(np.arange(n_agents), n_agent_neighbors, is_agent=True)
-    add_pairs(obstacle_idx, n_obstacle_neighbors, is_agent=False)
+    allowed = ~np.eye(n_agents, dtype=bool)  # [N, N]
+    if agent_pairs is not None:
+        allowed &= np.asarray(agent_pairs, dtype=bool)
+    add_pairs(np.arange(n_agents), n_agent_neighbors, allowed)
+    add_pairs(obstacle_idx, n_obstacle_neighbors, None)
     if boundary is not None:
-        eye = np.eye(world.dim_p)
-        walls = np.stack([sign * eye[d] for d in range(world.dim_p) for sign in (1.0, -1.0)])
-        half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (world.dim_p,)), 2)
-        wall_values = (
-            np.einsum("bnd,wd->bnw", q_agents, walls) + radius[:n_agents, None] - half_width
-        )
-        values.append(wall_values)
+        walls = _wall_normals(dim_p)  # [2·D, D]
+        half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (dim_p,)), 2)
+        signed = np.empty((num_envs, n_agents, 2 * dim_p))  # walls · q_i: +q_x, −q_x, …
+        signed[..., 0::2] = q_agents
+        signed[..., 1::2] = -q_agents
+        values.append(signed + radius[:n_agents, None] - half_width)
         directions.append(np.broadcast_to(walls, (num_envs, n_agents, *walls.shape)))
-        partners.append(np.full(wall_values.shape, -1))
+        partners.append(np.full(signed.shape, -1))
 
     if not values:
         empty = np.zeros((num_envs, n_agents, 0))
-        jac = None if dq_da is None else np.zeros((num_envs, n_agents, 0, dq_da.shape[-1]))
+        n_actions = dim_p if dq_gain is not None else None if dq_da is None else dq_da.shape[-1]
+        jac = None if n_actions is None else np.zeros((num_envs, n_agents, 0, n_actions))
         return Constraints(empty, jac, empty.astype(np.int64))
-    value = np.concatenate(values, axis=-1)  # [B, N, K]
-    direction = np.concatenate(directions, axis=2)  # [B, N, K, D]
-    jacobian = None if dq_da is None else np.einsum("bnkd,bnda->bnka", direction, dq_da)
-    return Constraints(value, jacobian, np.concatenate(partners, axis=-1).astype(np.int64))
+
+    def joined(parts: list[np.ndarray], axis: int) -> np.ndarray:
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=axis)
+
+    value = joined(values, -1)  # [B, N, K]
+    direction = joined(directions, 2)  # [B, N, K, D]
+    if dq_gain is not None:
+        jacobian = direction * dq_gain[None, :, None, None]  # [B, N, K, D = A]
+    elif dq_da is not None:
+        jacobian = np.einsum("bnkd,bnda->bnka", direction, dq_da)
+    else:
+        jacobian = None
+    return Constraints(value, jacobian, joined(partners, -1).astype(np.int64))
 
 
 def pair_collisions(world: World, rows: slice | np.ndarray, cols: slice | np.ndarray) -> np.ndarray:

@@ -144,7 +144,7 @@ class Navigation(Scenario):
     def constraints(self, world: World) -> Constraints:
         return collision_constraints(
             world,
-            self.force_jacobian(world),
+            self.force_gain(world),
             n_agent_neighbors=self.n_agent_neighbors,
             margin=self.constraint_margin,
         )

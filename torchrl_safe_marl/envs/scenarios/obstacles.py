@@ -152,7 +152,7 @@ class Obstacles(Navigation):
     def constraints(self, world: World) -> Constraints:
         return collision_constraints(
             world,
-            self.force_jacobian(world),
+            self.force_gain(world),
             n_agent_neighbors=self.n_agent_neighbors,
             obstacle_idx=self.obstacle_idx,
             n_obstacle_neighbors=self.n_obstacle_neighbors,

@@ -198,10 +198,8 @@ class Tag(Scenario):
     def action_force(self, world: World, action: np.ndarray) -> np.ndarray:
         return self.agent_accel[None, :, None] * action  # mpe2 per-agent sensitivity
 
-    def force_jacobian(self, world: World) -> np.ndarray | None:
-        eye = np.eye(self.dim_p)
-        jacobian = self.agent_accel[:, None, None] * eye  # [N, D, D]
-        return np.broadcast_to(jacobian, (world.num_envs, *jacobian.shape))
+    def force_gain(self, world: World) -> np.ndarray:
+        return self.agent_accel  # [N]
 
     # ---- per-step quantities -------------------------------------------------------------
     def caught(self, world: World) -> np.ndarray:
@@ -260,7 +258,7 @@ class Tag(Scenario):
     def constraints(self, world: World) -> Constraints:
         return collision_constraints(
             world,
-            self.force_jacobian(world),
+            self.force_gain(world),
             n_agent_neighbors=self.n_agent_neighbors,
             obstacle_idx=self.obstacle_idx,
             n_obstacle_neighbors=self.n_obstacle_neighbors,

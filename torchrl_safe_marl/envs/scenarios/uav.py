@@ -170,7 +170,7 @@ class UAV(TargetScenario):
         )
         return self.accel * direction  # [B, N, 3]
 
-    def force_jacobian(self, world: World) -> np.ndarray | None:
+    def force_gain(self, world: World) -> None:
         return None  # the thrust direction is not linear in (pitch, yaw)
 
     def after_step(self, world: World) -> None:

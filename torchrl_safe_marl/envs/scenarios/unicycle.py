@@ -169,7 +169,7 @@ class Unicycle(TargetScenario):
         mass = world.entities.mass[: self.n_agents, None]  # [N, 1]
         return mass * (desired - (1.0 - world.damping) * world.agent_vel) / world.dt
 
-    def force_jacobian(self, world: World) -> np.ndarray | None:
+    def force_gain(self, world: World) -> None:
         return None  # the velocity direction depends on the turn action
 
     # ---- per-step quantities -------------------------------------------------------------
