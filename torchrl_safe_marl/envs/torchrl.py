@@ -174,6 +174,14 @@ class ParticleEnv(EnvBase):
         reward, terminated, truncated = self.simulator.step(action.detach().cpu().numpy())
         return self._build(self.simulator.observe(), reward, terminated, truncated)
 
+    def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # EnvBase reshapes each reward to its spec and fills in missing done keys here;
+        # _build gives every reward and done key its spec's shape, so that is only
+        # needed for the type checks.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict)
+        return next_tensordict
+
     # ---- helpers -------------------------------------------------------------------------
     def _reset_mask(self, tensordict: TensorDictBase) -> np.ndarray | None:
         """Which worlds to reset: root ``_reset`` or any agent's group ``_reset``, ``[B]``."""
@@ -196,41 +204,41 @@ class ParticleEnv(EnvBase):
         truncated: np.ndarray,
     ) -> TensorDict:
         device, num_envs = self.device, self.num_envs
-        done = terminated | truncated
+        on_cpu = torch.device(device).type == "cpu"
 
-        def tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(array), dtype=dtype, device=device)
+        def tensor(array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
+            # one numpy pass converts and lays out; from_numpy then shares that buffer
+            converted = torch.from_numpy(np.asarray(array, dtype=dtype, order="C"))
+            return converted if on_cpu else converted.to(device)
 
         root_flags = {
-            "done": tensor(done[:, None], torch.bool),
-            "terminated": tensor(terminated[:, None], torch.bool),
-            "truncated": tensor(truncated[:, None], torch.bool),
+            "done": tensor((terminated | truncated)[:, None], np.bool_),
+            "terminated": tensor(terminated[:, None], np.bool_),
+            "truncated": tensor(truncated[:, None], np.bool_),
         }
-        source: dict[str, object] = dict(root_flags)
+        source: dict[str, torch.Tensor | TensorDict] = dict(root_flags)
         source["entity_position"] = tensor(self.simulator.world.pos[:, self.n_agents :])
         for group, agents in self.group_map.items():
-            n_group = len(range(self.n_agents)[agents])
-            shape = (num_envs, n_group)
+            shape = torch.Size([num_envs, len(range(self.n_agents)[agents])])
+            info = {name: tensor(value[:, agents, None]) for name, value in obs.info.items()}
             group_td = {
                 "observation": tensor(obs.observation[:, agents]),
                 "constraint": tensor(obs.constraints.value[:, agents]),
-                "constraint_partner": tensor(obs.constraints.partner[:, agents], torch.int64),
+                "constraint_partner": tensor(obs.constraints.partner[:, agents], np.int64),
                 "position": tensor(obs.position[:, agents]),
                 "velocity": tensor(obs.velocity[:, agents]),
-                "info": TensorDict(
-                    {name: tensor(value[:, agents, None]) for name, value in obs.info.items()},
-                    batch_size=shape,
-                    device=device,
-                ),
+                # every value is built here with its spec's shape, dtype and device, so
+                # the tensordicts skip their per-value checks (as TorchRL's GymLikeEnv)
+                "info": TensorDict._new_unsafe(info, batch_size=shape, device=device),
             }
             if obs.constraints.jacobian is not None:
                 group_td["constraint_jacobian"] = tensor(obs.constraints.jacobian[:, agents])
             if reward is not None:
                 group_td["reward"] = tensor(reward[:, agents, None])
             for key, flag in root_flags.items():
-                group_td[key] = flag.unsqueeze(1).expand(num_envs, n_group, 1)
-            source[group] = TensorDict(group_td, batch_size=shape, device=device)
-        return TensorDict(source, batch_size=self.batch_size, device=device)
+                group_td[key] = flag.unsqueeze(1).expand(*shape, 1)
+            source[group] = TensorDict._new_unsafe(group_td, batch_size=shape, device=device)
+        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=device)
 
 
 def _done_spec(shape: tuple[int, ...], device: torch.device | str) -> Categorical:
