@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import warnings
@@ -84,6 +85,21 @@ def mpe2_torchrl(n_agents: int, seconds: float, repeats: int) -> float:
         _, state["td"] = env.step_and_maybe_reset(td)
 
     return rate(step, seconds, repeats)
+
+
+def interleaved_ratio(num_envs: int, n_agents: int, seconds: float, rounds: int = 5) -> float:
+    """Median over rounds of ours / mpe2, each round timing mpe2, ours, mpe2 back to back.
+
+    The table's cells are timed one after another, so load that changes during the run
+    skews their ratios; the target is checked on this interleaved measurement.
+    """
+    ratios = []
+    for _ in range(rounds):
+        before = pettingzoo_parallel(mpe2_env(n_agents), seconds, 1)
+        ours = ours_torchrl(num_envs, n_agents, seconds, 1)
+        after = pettingzoo_parallel(mpe2_env(n_agents), seconds, 1)
+        ratios.append(ours / ((before + after) / 2))
+    return statistics.median(ratios)
 
 
 def peak_memory_child(num_envs: int, n_agents: int, steps: int) -> None:
@@ -163,8 +179,8 @@ def main() -> None:
     by_key = {(name, b, n): steps for name, b, n, steps in rows}
     checks = [
         (
-            "B=256, N=3 ≥ 100× mpe2 parallel API",
-            by_key[("ours, TorchRL ParticleEnv", 256, 3)] / reference[3],
+            "B=256, N=3 ≥ 100× mpe2 parallel API (interleaved, median of 5 rounds)",
+            interleaved_ratio(256, 3, args.seconds),
             100.0,
         ),
         (
