@@ -25,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -87,18 +88,20 @@ def mpe2_torchrl(n_agents: int, seconds: float, repeats: int) -> float:
     return rate(step, seconds, repeats)
 
 
-def interleaved_ratio(num_envs: int, n_agents: int, seconds: float, rounds: int = 5) -> float:
-    """Median over rounds of ours / mpe2, each round timing mpe2, ours, mpe2 back to back.
+def interleaved_ratio(
+    ours: Callable[[], float], n_agents: int, seconds: float, rounds: int = 5
+) -> float:
+    """Median over rounds of ``ours()`` / mpe2's parallel API, timed mpe2, ours, mpe2.
 
     The table's cells are timed one after another, so load that changes during the run
-    skews their ratios; the target is checked on this interleaved measurement.
+    skews their ratios; the targets are checked on these interleaved measurements.
     """
     ratios = []
     for _ in range(rounds):
         before = pettingzoo_parallel(mpe2_env(n_agents), seconds, 1)
-        ours = ours_torchrl(num_envs, n_agents, seconds, 1)
+        mine = ours()
         after = pettingzoo_parallel(mpe2_env(n_agents), seconds, 1)
-        ratios.append(ours / ((before + after) / 2))
+        ratios.append(mine / ((before + after) / 2))
     return statistics.median(ratios)
 
 
@@ -176,16 +179,21 @@ def main() -> None:
         f"(growth over the process after imports: {memory['growth_mib']:.0f} MiB)"
     )
 
-    by_key = {(name, b, n): steps for name, b, n, steps in rows}
     checks = [
         (
             "B=256, N=3 ≥ 100× mpe2 parallel API (interleaved, median of 5 rounds)",
-            interleaved_ratio(256, 3, args.seconds),
+            interleaved_ratio(lambda: ours_torchrl(256, 3, args.seconds, 1), 3, args.seconds),
             100.0,
         ),
         (
-            "PettingZoo adapter at B=1, N=3 ≥ 1× mpe2",
-            by_key[("ours, PettingZoo adapter", 1, 3)] / reference[3],
+            "PettingZoo adapter at B=1, N=3 ≥ 1× mpe2 (interleaved, median of 5 rounds)",
+            interleaved_ratio(
+                lambda: pettingzoo_parallel(
+                    parallel_env("navigation", n_agents=3), args.seconds, 1
+                ),
+                3,
+                args.seconds,
+            ),
             1.0,
         ),
     ]
