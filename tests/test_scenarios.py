@@ -12,6 +12,7 @@ from torchrl_safe_marl.envs.scenarios import SCENARIOS, Scenario, make_scenario
 from torchrl_safe_marl.envs.scenarios.base import other_agents
 from torchrl_safe_marl.envs.scenarios.constraints import (
     ABSENT_VALUE,
+    collision_constraints,
     neighbour_count,
     stopping_points,
 )
@@ -123,6 +124,24 @@ def test_constraints_are_negated_stopping_point_clearance(name: str) -> None:
     obstacle_clearance = clearance(agents, scenario.obstacle_idx).min(axis=-1)
     np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-9)
     assert ((constraints.value[..., 0] <= 0) == (agent_clearance >= 0))[has_mate].all()
+
+
+@pytest.mark.parametrize("name", ["navigation", "obstacles", "formation", "tag"])
+def test_force_gain_gives_the_jacobian_of_the_full_force_jacobian(name: str) -> None:
+    scenario = make_scenario(name, **CASES.get(name, {"n_agents": 4}))
+    world = scenario.make_world(4)
+    scenario.reset_world(world, np.arange(4), np.random.default_rng(0))
+    random_steps(scenario, world, 5)
+    options = {
+        "n_agent_neighbors": scenario.n_agent_neighbors,
+        "obstacle_idx": getattr(scenario, "obstacle_idx", None),
+        "n_obstacle_neighbors": getattr(scenario, "n_obstacle_neighbors", 0),
+        "boundary": getattr(scenario, "boundary", None),
+    }
+    by_gain = collision_constraints(world, scenario.force_gain(world), **options)
+    by_matrix = collision_constraints(world, scenario.force_jacobian(world), **options)
+    np.testing.assert_allclose(by_gain.jacobian, by_matrix.jacobian, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(by_gain.value, by_matrix.value)
 
 
 @pytest.mark.parametrize("name", NAMES)

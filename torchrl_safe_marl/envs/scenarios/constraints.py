@@ -99,10 +99,12 @@ def collision_constraints(
     obstacle_idx = np.zeros(0, dtype=int) if obstacle_idx is None else np.asarray(obstacle_idx)
     neighbour_count("n_agent_neighbors", n_agent_neighbors, n_agents - 1)
     neighbour_count("n_obstacle_neighbors", n_obstacle_neighbors, len(obstacle_idx))
-    q = stopping_points(world)  # [B, E, D]
-    q_agents = q[:, :n_agents]  # [B, N, D]
+    # Computed batch-last, [N, …, B], the layout of the world's state: numpy's loops then
+    # run along the batch. The results are [B, N, …] views.
+    q = stopping_points(world).transpose(1, 2, 0)  # [E, D, B]
+    q_agents = q[:n_agents]  # [N, D, B]
     radius = world.entities.size
-    # ∂q'/∂a = dt²/(m·d) · ∂F/∂a: [B, N, D, A], or for F = g·a the scalar factor [N]
+    # ∂q'/∂a = dt²/(m·d) · ∂F/∂a: [B, N, D, A], or for F = g·a the factor g_q [N]
     gain = world.dt**2 / (world.entities.mass[:n_agents] * world.damping)  # [N]
     dq_da = dq_gain = None
     if force_jacobian is not None and np.ndim(force_jacobian) <= 1:
@@ -110,38 +112,35 @@ def collision_constraints(
     elif force_jacobian is not None:
         dq_da = gain[None, :, None, None] * force_jacobian
 
+    # blocks of k constraints: values and partners [N, k, B], ∂c/∂q_i [N, k, D, B]
     values, directions, partners = [], [], []
 
     def add_pairs(others: np.ndarray, count: int, allowed: np.ndarray | None) -> None:
         if count == 0:
             return
-        n_others = len(others)
-        q_others = q[:, as_slice(others)]  # [B, M, D]
-        # q_i − q_o one coordinate at a time, D × [B, N, M] (cheaper than one [B, N, M, D])
-        offsets = [q_agents[:, :, None, d] - q_others[:, None, :, d] for d in range(dim_p)]
-        dist = np.sqrt(squared_norm(offsets))  # [B, N, M]
+        q_others = q[as_slice(others)]  # [M, D, B]
+        offsets = [q_agents[:, None, d] - q_others[None, :, d] for d in range(dim_p)]  # [N, M, B]
+        dist = np.sqrt(squared_norm(offsets))  # [N, M, B]
         if allowed is not None:
-            dist[:, ~allowed] = np.inf  # no self-pairs, no excluded pairs
-        nearest = np.argsort(dist, axis=-1)[..., :count]  # [B, N, count]
-        # The nearest partners' offsets and distances, recomputed from their gathered
-        # positions (the same numbers; a flat take is cheaper than fancy indexing).
-        in_batch = nearest + (np.arange(num_envs) * n_others)[:, None, None]
-        near_offset = [
-            q_agents[:, :, None, d] - np.take(q_others[..., d], in_batch) for d in range(dim_p)
-        ]
-        near_dist = np.sqrt(squared_norm(near_offset))  # [B, N, count]
-        clearance = radius[:n_agents, None] + np.take(radius[others], nearest) + margin
+            dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
+        nearest = np.argsort(dist, axis=1)[:, :count]  # [N, count, B]
+        # The nearest partners' offsets and distances, recomputed from their positions
+        # (the same numbers), gathered by a flat take of m·B + b from [M, B].
+        flat = nearest * num_envs + np.arange(num_envs)
+        near_offset = [q_agents[:, None, d] - np.take(q_others[:, d], flat) for d in range(dim_p)]
+        near_dist = np.sqrt(squared_norm(near_offset))  # [N, count, B]
+        clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
         value = clearance - near_dist
         scale = np.maximum(near_dist, _EPS)
-        direction = np.stack([-offset / scale for offset in near_offset], axis=-1)  # ∂c/∂q_i
+        direction = np.stack([-offset / scale for offset in near_offset], axis=2)
         if allowed is None:
             partners.append(np.full_like(nearest, -1))
         elif allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
             partners.append(np.take(others, nearest))
         else:
-            absent = ~np.take(allowed, nearest + (np.arange(n_agents) * n_agents)[:, None])
+            absent = ~np.take(allowed, nearest + (np.arange(n_agents) * n_agents)[:, None, None])
             value = np.where(absent, ABSENT_VALUE, value)
-            direction = np.where(absent[..., None], 0.0, direction)
+            direction = np.where(absent[:, :, None], 0.0, direction)
             partners.append(np.where(absent, -1, np.take(others, nearest)))
         values.append(value)
         directions.append(direction)
@@ -154,11 +153,11 @@ def collision_constraints(
     if boundary is not None:
         walls = _wall_normals(dim_p)  # [2·D, D]
         half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (dim_p,)), 2)
-        signed = np.empty((num_envs, n_agents, 2 * dim_p))  # walls · q_i: +q_x, −q_x, …
-        signed[..., 0::2] = q_agents
-        signed[..., 1::2] = -q_agents
-        values.append(signed + radius[:n_agents, None] - half_width)
-        directions.append(np.broadcast_to(walls, (num_envs, n_agents, *walls.shape)))
+        signed = np.empty((n_agents, 2 * dim_p, num_envs))  # walls · q_i: +q_x, −q_x, …
+        signed[:, 0::2] = q_agents
+        signed[:, 1::2] = -q_agents
+        values.append(signed + radius[:n_agents, None, None] - half_width[:, None])
+        directions.append(np.broadcast_to(walls[..., None], (n_agents, *walls.shape, num_envs)))
         partners.append(np.full(signed.shape, -1))
 
     if not values:
@@ -167,18 +166,19 @@ def collision_constraints(
         jac = None if n_actions is None else np.zeros((num_envs, n_agents, 0, n_actions))
         return Constraints(empty, jac, empty.astype(np.int64))
 
-    def joined(parts: list[np.ndarray], axis: int) -> np.ndarray:
-        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=axis)
+    def joined(parts: list[np.ndarray]) -> np.ndarray:
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
-    value = joined(values, -1)  # [B, N, K]
-    direction = joined(directions, 2)  # [B, N, K, D]
-    if dq_gain is not None:
-        jacobian = direction * dq_gain[None, :, None, None]  # [B, N, K, D = A]
+    value = joined(values).transpose(2, 0, 1)  # [B, N, K]
+    direction = joined(directions)  # [N, K, D, B]
+    if dq_gain is not None:  # ∂c/∂a = ∂c/∂q_i · g_q, [B, N, K, D = A]
+        jacobian = (direction * dq_gain[:, None, None, None]).transpose(3, 0, 1, 2)
     elif dq_da is not None:
-        jacobian = np.einsum("bnkd,bnda->bnka", direction, dq_da)
+        jacobian = np.einsum("nkdb,bnda->bnka", direction, dq_da)
     else:
         jacobian = None
-    return Constraints(value, jacobian, joined(partners, -1).astype(np.int64))
+    partner = joined(partners).transpose(2, 0, 1).astype(np.int64)  # [B, N, K]
+    return Constraints(value, jacobian, partner)
 
 
 def pair_collisions(world: World, rows: slice | np.ndarray, cols: slice | np.ndarray) -> np.ndarray:
