@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.modules import (
     AdaptiveParamNoise,
+    AgentLayerNorm,
     GaussianNoise,
     OrnsteinUhlenbeckNoise,
     make_actor,
@@ -165,11 +166,11 @@ def _layer_norm_params(noise: AdaptiveParamNoise):
     actor_mlp = noise.actor.module[0].module
     ln_indices = [
         name
-        for name, module in actor_mlp._empty_net.named_children()
-        if isinstance(module, torch.nn.LayerNorm)
+        for name, module in actor_mlp.layers.named_children()
+        if isinstance(module, AgentLayerNorm)
     ]
     assert ln_indices
-    prefix = ("module", "0", "module", "params")
+    prefix = ("module", "0", "module", "layers")
     return [prefix + (index, leaf) for index in ln_indices for leaf in ("weight", "bias")]
 
 
@@ -178,13 +179,37 @@ def test_param_noise_leaves_layer_norm_parameters_unperturbed(actor):
     clean = TensorDict.from_module(actor)
     for key in _layer_norm_params(noise):
         torch.testing.assert_close(noise.perturbed_params.get(key), clean.get(key))
-    linear_weight = ("module", "0", "module", "params", "0", "weight")
+    linear_weight = ("module", "0", "module", "layers", "0", "weight")
     assert not torch.allclose(noise.perturbed_params.get(linear_weight), clean.get(linear_weight))
+
+
+def test_param_noise_on_a_torchrl_multiagent_mlp_actor_leaves_layer_norm_unperturbed():
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MultiAgentMLP
+
+    mlp = MultiAgentMLP(
+        N_OBS,
+        N_ACT,
+        N_AGENTS,
+        centralized=False,
+        share_params=False,
+        depth=1,
+        num_cells=[16],
+        norm_class=torch.nn.LayerNorm,
+        norm_kwargs={"normalized_shape": 16},
+    )
+    actor = TensorDictModule(mlp, in_keys=[("agents", "observation")], out_keys=[ACTION])
+    noise = AdaptiveParamNoise(actor, initial_stddev=0.5)
+    clean = TensorDict.from_module(actor)
+    norm = ("module", "params", "1", "weight")
+    torch.testing.assert_close(noise.perturbed_params.get(norm), clean.get(norm))
+    weight = ("module", "params", "0", "weight")
+    assert not torch.allclose(noise.perturbed_params.get(weight), clean.get(weight))
 
 
 def test_param_noise_perturbation_has_standard_deviation_sigma(actor):
     noise = AdaptiveParamNoise(actor, initial_stddev=0.3)
-    key = ("module", "0", "module", "params", "3", "weight")  # 64 x 64 per agent
+    key = ("module", "0", "module", "layers", "3", "weight")  # 64 x 64 per agent
     difference = noise.perturbed_params.get(key) - TensorDict.from_module(actor).get(key)
     assert abs(difference.std().item() - 0.3) < 0.02
 

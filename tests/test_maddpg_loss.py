@@ -14,7 +14,7 @@ N_AGENTS, N_OBS, N_ACT, BATCH = 3, 6, 2, 32
 GAMMA = 0.95
 VALUE = ("agents", "state_action_value")
 ACTION = ("agents", "action")
-ACTOR_WEIGHT = ("module", "0", "module", "params", "0", "weight")  # [N, hidden, O]
+ACTOR_WEIGHT = ("module", "0", "module", "layers", "0", "weight")  # [N, hidden, O]
 
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
@@ -113,17 +113,63 @@ def test_critic_target_equals_reward_plus_discounted_target_q_of_target_actions(
     _perturb_(loss.target_actor_network_params)
     _perturb_(loss.target_value_network_params)
     data = _batch()
+    torch.testing.assert_close(loss.value_target(data), _expected_target(loss, actor, critic, data))
 
+
+def _expected_target(loss: MADDPGLoss, actor, critic, data: TensorDict) -> torch.Tensor:
+    """y = r + γ (1 - d) Q'(x', μ'(o')), with the target parameters swapped into the networks."""
     next_td = data["next"].clone()
     with torch.no_grad():
         with loss.target_actor_network_params.to_module(actor):
-            actor(next_td)  # μ'(o')
+            actor(next_td)
         with loss.target_value_network_params.to_module(critic):
-            critic(next_td)  # Q'(x', μ'(o'))
-    not_terminated = (~data["next", "terminated"]).float().unsqueeze(-1)  # [B, 1, 1]
-    expected = data["next", "agents", "reward"] + GAMMA * not_terminated * next_td.get(VALUE)
+            critic(next_td)
+    not_terminated = (~data["next", "terminated"]).to(next_td.get(VALUE).dtype).unsqueeze(-1)
+    return data["next", "agents", "reward"] + GAMMA * not_terminated * next_td.get(VALUE)
 
-    torch.testing.assert_close(loss.value_target(data), expected)
+
+def test_targets_and_detached_critic_follow_optimiser_steps_and_soft_updates():
+    actor, critic = _networks()
+    loss = _loss(actor, critic)
+    updater = SoftUpdate(loss, tau=0.3)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=0.05)
+    for seed in range(3):
+        out = loss(_batch(seed=seed))
+        optimizer.zero_grad()
+        (out["loss_actor"] + out["loss_value"]).backward()
+        optimizer.step()
+        updater.step()
+    data = _batch(seed=10)
+    torch.testing.assert_close(loss.value_target(data), _expected_target(loss, actor, critic, data))
+    # the actor loss sees the current critic: with the policy's own action in every slot
+    td = data.clone()
+    with torch.no_grad():
+        actor(td)
+        critic(td)
+    loss.others_actions = "policy"
+    torch.testing.assert_close(loss.loss_actor(data)[0], -td.get(VALUE).mean())
+
+
+def test_loss_moved_to_another_dtype_evaluates_with_the_moved_parameters():
+    actor, critic = _networks()
+    loss = _loss(actor, critic)
+    _perturb_(loss.target_value_network_params)
+    loss.double()
+    data = _batch().apply(lambda x: x.double() if x.is_floating_point() else x)
+    out = loss(data)
+    assert out["loss_value"].dtype == torch.float64
+    torch.testing.assert_close(loss.value_target(data), _expected_target(loss, actor, critic, data))
+
+
+def test_loaded_state_dict_reaches_the_target_networks():
+    trained = _loss(*_networks(seed=0))
+    _perturb_(trained.target_actor_network_params)
+    _perturb_(trained.target_value_network_params)
+    fresh = _loss(*_networks(seed=1))
+    data = _batch()
+    assert not torch.allclose(fresh.value_target(data), trained.value_target(data))
+    fresh.load_state_dict(trained.state_dict())
+    torch.testing.assert_close(fresh.value_target(data), trained.value_target(data))
 
 
 def test_value_loss_is_squared_error_to_the_target():

@@ -1,6 +1,7 @@
 """TensorDict modules: actors, critics and exploration."""
 
 from torchrl_safe_marl.modules.actors import action_bounds_from_spec, make_actor
+from torchrl_safe_marl.modules.agent_mlp import AgentLayerNorm, AgentLinear, AgentMLP
 from torchrl_safe_marl.modules.critics import (
     CRITIC_KINDS,
     CentralizedCritic,
@@ -21,6 +22,9 @@ __all__ = [
     "CRITIC_KINDS",
     "EXPLORATION_KINDS",
     "AdaptiveParamNoise",
+    "AgentLayerNorm",
+    "AgentLinear",
+    "AgentMLP",
     "CentralizedCritic",
     "GaussianNoise",
     "IndependentCritic",

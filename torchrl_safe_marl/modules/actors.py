@@ -1,4 +1,4 @@
-"""Deterministic multi-agent actors μ_i(o_i) built from :class:`~torchrl.modules.MultiAgentMLP`."""
+"""Deterministic multi-agent actors μ_i(o_i) built from :class:`~torchrl_safe_marl.modules.AgentMLP`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import TensorSpec
-from torchrl.modules import MultiAgentMLP, TanhModule
+from torchrl.modules import TanhModule
+
+from torchrl_safe_marl.modules.agent_mlp import AgentMLP
 
 __all__ = ["make_actor", "action_bounds_from_spec"]
 
@@ -65,8 +67,8 @@ def make_actor(
         a_i = \mathrm{low} + (\mathrm{high} - \mathrm{low}) \frac{\tanh(u_i) + 1}{2},
 
     which is :math:`a_i = \tanh(u_i) \in [-1, 1]^A` when no ``action_spec`` is
-    given. The agents are evaluated together by a
-    :class:`~torchrl.modules.MultiAgentMLP` (``centralized=False``), so the module
+    given. The agents are evaluated together by an
+    :class:`~torchrl_safe_marl.modules.AgentMLP`, so the module
     maps ``(group, "observation")`` of shape ``[*, N, O]`` to ``(group, "action")``
     of shape ``[*, N, A]``.
 
@@ -83,7 +85,7 @@ def make_actor(
         num_cells (int or sequence of int): hidden layer sizes. Defaults to ``(64, 64)``
             (Lowe et al. 2017).
         activation_class (type): hidden activation. Defaults to :class:`~torch.nn.ReLU`.
-        layer_norm (bool): put a :class:`~torch.nn.LayerNorm` after every hidden
+        layer_norm (bool): put a layer norm (:class:`~torchrl_safe_marl.modules.AgentLayerNorm`) after every hidden
             linear layer (before its activation), as parameter-space noise needs
             (Plappert et al. 2017, §3). Defaults to ``False``.
         action_spec (TensorSpec, optional): a bounded action spec; the tanh output
@@ -113,24 +115,15 @@ def make_actor(
         >>> bool(actor(td)["agents", "action"].abs().max() <= 1)
         True
     """
-    if isinstance(num_cells, int):
-        num_cells = [num_cells, num_cells]
-    num_cells = list(num_cells)
-    mlp_kwargs = {}
-    if layer_norm:
-        mlp_kwargs["norm_class"] = nn.LayerNorm
-        mlp_kwargs["norm_kwargs"] = [{"normalized_shape": cells} for cells in num_cells]
-    mlp = MultiAgentMLP(
-        n_agent_inputs=n_agent_inputs,
-        n_agent_outputs=n_agent_actions,
-        n_agents=n_agents,
-        centralized=False,
+    mlp = AgentMLP(
+        n_agent_inputs,
+        n_agent_actions,
+        n_agents,
         share_params=share_params,
-        depth=len(num_cells),
         num_cells=num_cells,
         activation_class=activation_class,
+        layer_norm=layer_norm,
         device=device,
-        **mlp_kwargs,
     )
     observation = (group, observation_key)
     preactivation = (group, preactivation_key)

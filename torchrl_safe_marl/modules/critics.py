@@ -35,7 +35,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import MLP, MultiAgentMLP
+from torchrl.modules import MLP
+
+from torchrl_safe_marl.modules.agent_mlp import AgentMLP
 
 __all__ = [
     "CentralizedCritic",
@@ -119,8 +121,8 @@ class CentralizedCritic(_MultiAgentCritic):
     Agent ``i``'s critic is an MLP on the concatenation of every agent's
     observation and action (Lowe et al. 2017, §4.1), ordered ego-first:
     ``(o_i, a_i)`` and then the other agents' pairs in index order. It has the
-    parameters of ``MultiAgentMLP(centralized=True)``; it is evaluated as a
-    ``MultiAgentMLP(centralized=False)`` on an input whose row ``i`` is the joint
+    parameters of ``MultiAgentMLP(centralized=True)``; it is evaluated as an
+    :class:`~torchrl_safe_marl.modules.AgentMLP` on an input whose row ``i`` is the joint
     vector seen by :math:`Q_i`, which lets row ``i`` carry agent ``i``'s own
     action from ``own_action_key`` (see the module docstring) at no extra cost.
     With separate parameters the ordering is only a fixed relabelling of each
@@ -180,13 +182,11 @@ class CentralizedCritic(_MultiAgentCritic):
             value_key=value_key,
         )
         cells = _num_cells(num_cells)
-        self.net = MultiAgentMLP(
-            n_agent_inputs=n_agents * (n_agent_inputs + n_agent_actions),
-            n_agent_outputs=1,
-            n_agents=n_agents,
-            centralized=False,
+        self.net = AgentMLP(
+            n_agents * (n_agent_inputs + n_agent_actions),
+            1,
+            n_agents,
             share_params=share_params,
-            depth=len(cells),
             num_cells=cells,
             activation_class=activation_class,
             device=device,
@@ -197,20 +197,15 @@ class CentralizedCritic(_MultiAgentCritic):
         )
 
     def _value(self, tensordict, observation, action, own_action):
-        n_agents = action.shape[-2]
         order = self.ego_order.to(action.device)  # [N, N]: row i lists i first, then the others
-        if own_action is None:
-            pairs = torch.cat([observation, action], -1)  # [*, N, O + A]
-            rows = pairs[..., order, :].flatten(-2)  # [*, N, N (O + A)]
-        else:
-            # row i: the joint action with agent i's own action in slot i
-            own_slot = torch.eye(n_agents, dtype=torch.bool, device=action.device).unsqueeze(-1)
-            actions = torch.where(own_slot, own_action.unsqueeze(-3), action.unsqueeze(-3))
-            observations = observation.unsqueeze(-3).expand(*actions.shape[:-1], -1)
-            pairs = torch.cat([observations, actions], -1)  # [*, N, N, O + A]
-            index = order.reshape(*(1,) * (pairs.ndim - 3), n_agents, n_agents, 1)
-            rows = torch.take_along_dim(pairs, index, dim=-2)
-            rows = rows.flatten(-2)  # [*, N, N (O + A)]
+        pairs = torch.cat([observation, action], -1)  # [*, N, O + A]
+        rows = pairs[..., order, :].flatten(-2)  # [*, N, N (O + A)]
+        if own_action is not None:
+            # ego-first: agent i's own action is in slot 0 of row i, right after o_i
+            n_obs = observation.shape[-1]
+            rows = torch.cat(
+                [rows[..., :n_obs], own_action, rows[..., n_obs + own_action.shape[-1] :]], -1
+            )
         return self.net(rows)  # [*, N, 1]
 
 
@@ -263,13 +258,11 @@ class IndependentCritic(_MultiAgentCritic):
             value_key=value_key,
         )
         cells = _num_cells(num_cells)
-        self.net = MultiAgentMLP(
-            n_agent_inputs=n_agent_inputs + n_agent_actions,
-            n_agent_outputs=1,
-            n_agents=n_agents,
-            centralized=False,
+        self.net = AgentMLP(
+            n_agent_inputs + n_agent_actions,
+            1,
+            n_agents,
             share_params=share_params,
-            depth=len(cells),
             num_cells=cells,
             activation_class=activation_class,
             device=device,
@@ -379,13 +372,10 @@ class KNNCritic(_MultiAgentCritic):
                 device=device,
             )
         else:
-            self.net = MultiAgentMLP(
-                n_agent_inputs=in_features,
-                n_agent_outputs=1,
-                n_agents=n_agents,
-                centralized=False,
-                share_params=False,
-                depth=len(cells),
+            self.net = AgentMLP(
+                in_features,
+                1,
+                n_agents,
                 num_cells=cells,
                 activation_class=activation_class,
                 device=device,

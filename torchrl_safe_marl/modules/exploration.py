@@ -32,6 +32,8 @@ from torchrl.envs.utils import ExplorationType, exploration_type, set_exploratio
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.modules.models.multiagent import MultiAgentNetBase
 
+from torchrl_safe_marl.modules.agent_mlp import AgentLayerNorm
+
 __all__ = [
     "AdaptiveParamNoise",
     "EXPLORATION_KINDS",
@@ -42,6 +44,7 @@ __all__ = [
 ]
 
 _NORM_LAYERS = (
+    AgentLayerNorm,
     nn.LayerNorm,
     nn.GroupNorm,
     nn.modules.batchnorm._NormBase,

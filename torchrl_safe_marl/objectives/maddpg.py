@@ -13,7 +13,6 @@ from torchrl.modules.tensordict_module.actors import ActorCriticWrapper
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import (
     ValueEstimators,
-    _cache_values,
     dispatch_value_estimator,
     distance_loss,
 )
@@ -247,6 +246,7 @@ class MADDPGLoss(LossModule):
         )
         self.actor_critic.module[0] = self.actor_network
         self.actor_critic.module[1] = self.value_network
+        self._bind_networks()
 
         self.set_keys(
             action=(group, "action"),
@@ -256,6 +256,37 @@ class MADDPGLoss(LossModule):
             done=(group, "done"),
             terminated=(group, "terminated"),
         )
+
+    def _bind_networks(self) -> None:
+        """Gives every network the parameters it is evaluated with, once, instead of per call.
+
+        The online actor and critic hold ``actor_network_params`` and
+        ``value_network_params`` themselves. Three copies hold the other parameter
+        sets as tensors sharing their storage, with gradients off: the critic with
+        detached parameters (the actor loss must not reach the critic), and the
+        target actor and critic. Optimisers, :class:`~torchrl.objectives.SoftUpdate`
+        and ``load_state_dict`` update parameters in place, so the copies follow;
+        moving the loss (``.to(device)``) binds them again.
+        """
+        self.actor_network_params.to_module(self.actor_network)
+        self.value_network_params.to_module(self.value_network)
+        bound = {
+            "_detached_value_network": (self.value_network, self.value_network_params.detach()),
+            "_target_actor_network": (self.actor_network, self.target_actor_network_params),
+            "_target_value_network": (self.value_network, self.target_value_network_params),
+        }
+        for name, (network, params) in bound.items():
+            copy = self.__dict__.get(name)
+            if copy is None:
+                copy = deepcopy(network)
+                self.__dict__[name] = copy
+            params.to_module(copy)
+            copy.requires_grad_(False)
+
+    def _apply(self, *args, **kwargs):
+        out = super()._apply(*args, **kwargs)
+        self._bind_networks()
+        return out
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
@@ -347,17 +378,13 @@ class MADDPGLoss(LossModule):
             *self.actor_network.in_keys, *self.value_network.in_keys, action_key, strict=False
         ).detach()
         batch_action = td_copy.get(action_key)  # [*, N, A]
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            td_copy = self.actor_network(td_copy)
+        td_copy = self.actor_network(td_copy)
         policy_action = td_copy.get(action_key)  # [*, N, A]
 
-        with self._cached_detached_value_params.to_module(
-            self.value_network, preserve_module_state=False
-        ):
-            if self.others_actions == "policy":
-                value = self.value_network(td_copy).get(value_key)  # [*, N, 1]
-            else:
-                value = self._substituted_value(td_copy, batch_action, policy_action)
+        if self.others_actions == "policy":
+            value = self._detached_value_network(td_copy).get(value_key)  # [*, N, 1]
+        else:
+            value = self._substituted_value(td_copy, batch_action, policy_action)
         loss_actor = -value.squeeze(-1)  # [*, N]
 
         if self.policy_reg_coef != 0.0:
@@ -388,15 +415,19 @@ class MADDPGLoss(LossModule):
         batch_action: torch.Tensor,
         policy_action: torch.Tensor,
     ) -> torch.Tensor:
-        """:math:`Q_i` of the joint action with agent i's policy action and the others' batch actions."""
+        """:math:`Q_i` of the joint action with agent i's policy action and the others' batch actions.
+
+        The critic is evaluated with detached parameters: only the actors get gradients.
+        """
         action_key = self.tensor_keys.action
         value_key = self.tensor_keys.state_action_value
-        own_action_key = getattr(self.value_network, "own_action_key", None)
-        td_critic = td_copy.select(*self.value_network.in_keys, strict=False)
+        critic = self._detached_value_network
+        own_action_key = getattr(critic, "own_action_key", None)
+        td_critic = td_copy.select(*critic.in_keys, strict=False)
         if self.substitution == "auto" and own_action_key is not None:
             td_critic.set(action_key, batch_action)
             td_critic.set(own_action_key, policy_action)
-            return self.value_network(td_critic).get(value_key)  # [*, N, 1]
+            return critic(td_critic).get(value_key)  # [*, N, 1]
 
         n_agents = batch_action.shape[-2]
         own_slot = torch.eye(n_agents, dtype=torch.bool, device=batch_action.device).unsqueeze(-1)
@@ -407,7 +438,7 @@ class MADDPGLoss(LossModule):
         td_joint = td_critic.unsqueeze(-1).expand(*td_critic.batch_size, n_agents)
         td_joint = td_joint.exclude(action_key)
         td_joint.set(action_key, joint_action)
-        value = self.value_network(td_joint).get(value_key)  # [*, N, N, 1]
+        value = critic(td_joint).get(value_key)  # [*, N, N, 1]
         return value.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)  # [*, N, 1]
 
     def _estimator_input(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -442,8 +473,12 @@ class MADDPGLoss(LossModule):
             tensordict (TensorDictBase): the replay batch.
         """
         td = self._estimator_input(tensordict)
-        target = self.value_estimator.value_estimate(td, target_params=self._cached_target_params)
-        return target.detach()
+        network_keys = {*self.actor_network.in_keys, *self.value_network.in_keys}
+        next_td = tensordict.get("next").select(*network_keys, strict=False)
+        with torch.no_grad():
+            next_td = self._target_value_network(self._target_actor_network(next_td))
+        next_value = next_td.get(self.tensor_keys.state_action_value)  # [*, N, 1]
+        return self.value_estimator.value_estimate(td, next_value=next_value).detach()
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         r"""The critic loss :math:`(Q_i(x, a) - y_i)^2` and its diagnostics.
@@ -455,8 +490,7 @@ class MADDPGLoss(LossModule):
             the reduced loss and a dict of scalar diagnostics.
         """
         td_copy = tensordict.select(*self.value_network.in_keys, strict=False).detach()
-        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
-            self.value_network(td_copy)
+        self.value_network(td_copy)
         pred_value = td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)  # [*, N]
         target_value = self.value_target(tensordict).squeeze(-1)  # [*, N]
         loss_value = distance_loss(pred_value, target_value, loss_function=self.loss_function)
@@ -507,22 +541,3 @@ class MADDPGLoss(LossModule):
             value_network=self.actor_critic,
             **hp,
         )
-
-    @property
-    @_cache_values
-    def _cached_target_params(self):
-        return TensorDict(
-            {
-                "module": {
-                    "0": self.target_actor_network_params,
-                    "1": self.target_value_network_params,
-                }
-            },
-            batch_size=self.target_actor_network_params.batch_size,
-            device=self.target_actor_network_params.device,
-        )
-
-    @property
-    @_cache_values
-    def _cached_detached_value_params(self):
-        return self.value_network_params.detach()
