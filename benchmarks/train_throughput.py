@@ -78,7 +78,8 @@ from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 sys.path.insert(0, str(Path(__file__).parent))
-from timing import Stopwatch, markdown_table  # noqa: E402
+from timing import Stopwatch, interleaved_rates, markdown_table  # noqa: E402
+from update_floor import bare_gradient_step  # noqa: E402
 
 from torchrl_safe_marl.training import builders  # noqa: E402
 from torchrl_safe_marl.training.config import validate  # noqa: E402
@@ -475,6 +476,38 @@ def profile_updates(loops: list[TrainingLoop], steps: int, top: int = 30) -> lis
     return reports
 
 
+def update_rates(
+    loops: dict[str, TrainingLoop], cfg: DictConfig, seconds: float, repeats: int
+) -> dict[str, float]:
+    """Gradient steps per second of each loop and of the bare-torch floor, interleaved.
+
+    Each loop steps on one minibatch sampled beforehand from its buffer, so only the
+    update is timed; the floor (``update_floor.py``) does the same arithmetic with
+    networks of the same sizes and no library code around it.
+    """
+    any_loop = next(iter(loops.values()))
+    sample = any_loop.buffer.sample()
+    group = REFERENCE_GROUP if sample.get(REFERENCE_GROUP, None) is not None else "agents"
+    n_obs = sample.get((group, "observation")).shape[-1]
+    n_act = sample.get((group, "action")).shape[-1]
+    steps = {}
+    for name, loop in loops.items():
+        batch = loop.buffer.sample()
+        steps[name] = lambda loop=loop, batch=batch: loop.update(batch)
+    steps["bare torch floor"] = bare_gradient_step(
+        cfg.env.n_agents,
+        n_obs,
+        n_act,
+        cfg.buffer.batch_size,
+        list(cfg.critic.num_cells),
+        gamma=cfg.algo.gamma,
+        tau=cfg.algo.tau,
+        lr=cfg.algo.lr_critic,
+        max_grad_norm=cfg.algo.max_grad_norm,
+    )
+    return interleaved_rates(steps, seconds, repeats)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="training time per loop")
@@ -495,6 +528,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--loops", choices=("both", "ours", "reference"), default="both", help="which loops to run"
+    )
+    parser.add_argument(
+        "--update-repeats",
+        type=int,
+        default=5,
+        help="after the runs, time the update alone against the bare-torch floor (0: skip)",
     )
     parser.add_argument(
         "--profile-steps",
@@ -620,6 +659,22 @@ def main() -> None:
             f"{'PASS' if ok else 'MISS'}  ours reaches {args.target_reward:g} within the budget "
             "before the reference does"
         )
+
+    if args.update_repeats:
+        rates = update_rates(loops, cfg, seconds=2.0, repeats=args.update_repeats)
+        floor = rates["bare torch floor"]
+        rows = [(name, value, f"{value / floor:.2f}×") for name, value in rates.items()]
+        print(
+            f"\nupdate only, on a fixed minibatch (median of {args.update_repeats} interleaved "
+            "2-s rounds):"
+        )
+        print(markdown_table(("update", "updates/s", "of the floor"), rows))
+        if "reference" in loops:
+            reference = rates["reference"]
+            print(
+                f"the floor is {floor / reference:.2f}× the reference: no implementation of "
+                "these networks at this batch size gets much further above the reference"
+            )
 
     if args.profile_steps:
         for loop, report in zip(
