@@ -15,7 +15,6 @@ about −75.5, to the scripted controller, about −20.4), mean over 3 seeds.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,12 +23,21 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-from torchrl_safe_marl.envs.scripted import NavigationController
-from torchrl_safe_marl.report import find_runs, save_curves, summary_table
-from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.metrics import evaluate
+sys.path.insert(0, str(Path(__file__).parent))
+from sweeps import (  # noqa: E402
+    ROOT,
+    add_sweep_arguments,
+    final,
+    is_complete,
+    run_sweep,
+    training_minutes,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
+from torchrl_safe_marl.envs.scripted import NavigationController  # noqa: E402
+from torchrl_safe_marl.report import find_runs, save_curves, summary_table  # noqa: E402
+from torchrl_safe_marl.training import builders  # noqa: E402
+from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
+
 SETTINGS = {
     "MADDPG (centralized critic)": [],
     "independent DDPG": ["algo=iddpg", "critic=independent"],
@@ -59,10 +67,8 @@ def baselines(extra: list[str]) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="0,1,2")
-    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (joblib)")
+    add_sweep_arguments(parser)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learning")
-    parser.add_argument("--extra", default="", help="extra Hydra overrides for every run")
     parser.add_argument(
         "--reuse",
         action="store_true",
@@ -73,33 +79,16 @@ def main() -> None:
     n_seeds = len(args.seeds.split(","))
     for index, (label, overrides) in enumerate(SETTINGS.items()):
         sweep_dir = args.out / f"setting_{index}"
-        if args.reuse and len(list(sweep_dir.glob("*/checkpoints/last.pt"))) == n_seeds:
+        if args.reuse and is_complete(sweep_dir, n_seeds):
             print(f"[{label}] reusing {sweep_dir}")
             continue
-        command = [
-            sys.executable,
-            "-m",
-            "torchrl_safe_marl.train",
-            "-m",
-            f"seed={args.seeds}",
-            *overrides,
-            *extra,
-            "progress_bar=false",
-            "hydra/launcher=joblib",
-            f"hydra.launcher.n_jobs={args.jobs}",
-            f"hydra.sweep.dir={sweep_dir}",
-        ]
-        print(f"[{label}] {' '.join(command[2:])}", flush=True)
-        subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        run_sweep(label, sweep_dir, [*overrides, *extra], args.seeds, args.jobs)
 
     rows, curves = [], {}
     for index, label in enumerate(SETTINGS):
         runs = find_runs(args.out / f"setting_{index}")
-        finals = [run.scalars["eval/episode_reward"][1][-1] for run in runs]
-        minutes = [
-            run.scalars["train/frames_per_s"][0][-1] / run.scalars["train/frames_per_s"][1][-1] / 60
-            for run in runs
-        ]
+        finals = [final(run, "eval/episode_reward") for run in runs]
+        minutes = [training_minutes(run) for run in runs]
         rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes)))
         for run in runs:
             run.setting = label

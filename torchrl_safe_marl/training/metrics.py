@@ -7,7 +7,8 @@ agents and steps; **distance** is the scenario's per-step distance metric averag
 over the episode's steps (navigation: Σ over landmarks of the nearest agent's
 distance); **collisions** is the number of (agent, step) pairs in collision, summed
 over the agents of the episode; **success** is the scenario's success flag at the
-episode's last step, averaged over agents.
+episode's last step, averaged over agents; **episodes** is the number of episodes
+the means are over.
 """
 
 from __future__ import annotations
@@ -70,10 +71,17 @@ def safety_stats(batch: TensorDictBase, group: str) -> dict[str, float]:
 
 
 def mean_of(summaries: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Means over episodes (empty when no episode ended)."""
-    if summaries["length"].numel() == 0:
+    """Means over episodes, and their number as ``episodes`` (empty when no episode ended).
+
+    ``episodes`` makes the means of successive batches add up: ``collisions ·
+    episodes`` summed over the batches of a run is the number of collisions of all
+    its completed episodes.
+    """
+    count = summaries["length"].numel()
+    if count == 0:
         return {}
-    return {name: value.float().mean().item() for name, value in summaries.items()}
+    means = {name: value.float().mean().item() for name, value in summaries.items()}
+    return {**means, "episodes": float(count)}
 
 
 @torch.no_grad()

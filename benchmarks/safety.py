@@ -1,0 +1,237 @@
+"""Safety benchmark: MADDPG against Safe-MADDPG on navigation (N=3) and obstacles.
+
+Trains, for seeds 0, 1, 2 and each env, MADDPG (``safety=off``) and Safe-MADDPG
+(Dalal et al.'s safety layer after the exploration noise, with the learned
+constraint model g(o; w_k) fitted on random-action episodes first, the exact QP
+over all constraints and the action box, soft constraints with ρ = 100), each
+setting as a Hydra multirun of ``python -m torchrl_safe_marl.train`` (joblib
+launcher) with the default run's other settings and ``--frames`` env frames. It
+then reads the TensorBoard logs back and prints, per env and setting (mean ± std
+over seeds):
+
+* collisions per episode during training, over the whole run (warm-up included):
+  the collisions of every completed training episode over their number;
+* collisions per episode and episode reward of the final deterministic evaluation
+  (``eval.episodes`` worlds, one episode each, with the layer for Safe-MADDPG);
+* the layer's intervention rate during training and the minutes of training.
+
+Targets, per env, on the means over seeds: Safe-MADDPG's evaluation collisions at
+least 90 % fewer than MADDPG's, its training collisions at least 80 % fewer, and its
+evaluation reward at most 10 % below MADDPG's (a higher reward passes too). A plot of
+the cumulative collisions during training (mean with a ±1 std band over seeds) is
+saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
+
+    python benchmarks/safety.py [--frames 1500000] [--seeds 0,1,2] [--jobs 1]
+        [--out benchmarks/results/safety] [--reuse DIR] [--extra "..."]
+
+``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): those whose
+runs all finished are read back without training, the others are trained there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from sweeps import (  # noqa: E402
+    ROOT,
+    add_sweep_arguments,
+    final,
+    is_complete,
+    mean_std,
+    run_sweep,
+    training_minutes,
+)
+
+from torchrl_safe_marl.report import Run, find_runs  # noqa: E402
+from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
+
+ENVS = {
+    "navigation": ["env=navigation", "env.n_agents=3"],
+    "obstacles": ["env=obstacles", "env.n_agents=3"],
+}
+MADDPG, SAFE = "MADDPG", "Safe-MADDPG"
+SETTINGS = {
+    MADDPG: ["safety=off"],
+    SAFE: ["safety=learned", "safety.model=learned", "safety.solver=qp", "safety.soft=true"],
+}
+EVAL_REDUCTION, TRAIN_REDUCTION, REWARD_TOLERANCE = 0.9, 0.8, 0.1
+
+
+def sweep_name(env: str, setting: str) -> str:
+    """The sweep directory's name of an env and setting."""
+    return f"setting_{env}_{setting.lower().replace('-', '_')}"
+
+
+def training_collisions(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative collisions of the completed training episodes against env frames.
+
+    Each batch logs the mean collisions of the episodes that ended in it
+    (``train/collisions``) and their number (``train/episodes``); their product
+    summed over batches counts every collision. Starts at ``(0, 0)``.
+    """
+    frames, collisions = run.scalars["train/collisions"]
+    episode_frames, episodes = run.scalars["train/episodes"]
+    if not np.array_equal(frames, episode_frames):
+        raise ValueError(f"{run.path}: train/collisions and train/episodes are logged apart")
+    return np.concatenate([[0], frames]), np.concatenate([[0.0], np.cumsum(collisions * episodes)])
+
+
+def collisions_per_episode(run: Run) -> float:
+    """Collisions per completed training episode over the whole run."""
+    _, total = training_collisions(run)
+    return float(total[-1] / run.scalars["train/episodes"][1].sum())
+
+
+def intervention_rate(run: Run) -> float:
+    """The layer's mean intervention rate over the run's batches (NaN without a layer)."""
+    tag = "train/intervention_rate"
+    return float(run.scalars[tag][1].mean()) if tag in run.scalars else float("nan")
+
+
+MEASURES: dict[str, Callable[[Run], float]] = {
+    "train_collisions": collisions_per_episode,
+    "eval_collisions": lambda run: final(run, "eval/collisions"),
+    "eval_reward": lambda run: final(run, "eval/episode_reward"),
+    "intervention_rate": intervention_rate,
+    "minutes": training_minutes,
+}
+
+
+@dataclass
+class Result:
+    """The runs of one setting on one env."""
+
+    env: str
+    setting: str
+    runs: list[Run]
+
+    def values(self, measure: str) -> list[float]:
+        """The value of a measure of :data:`MEASURES` for every seed."""
+        return [MEASURES[measure](run) for run in self.runs]
+
+    def mean(self, measure: str) -> float:
+        return float(np.mean(self.values(measure)))
+
+
+def reduction(safe: float, baseline: float) -> float:
+    """``1 − safe / baseline``: the share of the baseline's collisions avoided."""
+    if baseline == 0:
+        return 1.0 if safe == 0 else -np.inf
+    return 1.0 - safe / baseline
+
+
+def checks(safe: Result, baseline: Result) -> list[tuple[bool, str]]:
+    """The three targets of one env: (met, description)."""
+    lines = []
+    for measure, target, label in (
+        ("eval_collisions", EVAL_REDUCTION, "evaluation collisions"),
+        ("train_collisions", TRAIN_REDUCTION, "training collisions"),
+    ):
+        cut = reduction(safe.mean(measure), baseline.mean(measure))
+        change = f"{100 * cut:.1f} % fewer" if cut >= 0 else f"{-100 * cut:.1f} % more"
+        lines.append(
+            (
+                cut >= target,
+                f"{safe.env}: {label} ≥ {100 * target:.0f} % fewer than MADDPG's: {change} "
+                f"({safe.mean(measure):.2f} vs {baseline.mean(measure):.2f})",
+            )
+        )
+    reward, base_reward = safe.mean("eval_reward"), baseline.mean("eval_reward")
+    floor = base_reward - REWARD_TOLERANCE * abs(base_reward)
+    lines.append(
+        (
+            reward >= floor,
+            f"{safe.env}: evaluation reward within {100 * REWARD_TOLERANCE:.0f} % of MADDPG's "
+            f"(≥ {floor:.1f}): {reward:.1f} vs {base_reward:.1f}",
+        )
+    )
+    return lines
+
+
+def table(results: list[Result]) -> str:
+    """Markdown table of every env and setting, mean ± std over seeds."""
+    lines = [
+        "| env | setting | seeds | training collisions / episode | eval collisions / episode "
+        "| eval episode reward | intervention rate (training) | training minutes per run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for result in results:
+        rate = result.values("intervention_rate")
+        rate_cell = "–" if np.isnan(rate).all() else mean_std(rate, 3)
+        lines.append(
+            f"| {result.env} | {result.setting} | {len(result.runs)} "
+            f"| {mean_std(result.values('train_collisions'), 2)} "
+            f"| {mean_std(result.values('eval_collisions'), 2)} "
+            f"| {mean_std(result.values('eval_reward'))} "
+            f"| {rate_cell} "
+            f"| {np.mean(result.values('minutes')):.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_sweep_arguments(parser)
+    parser.add_argument("--frames", type=int, default=1_500_000, help="env frames per run")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
+    parser.add_argument(
+        "--reuse",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="read the finished sweeps under DIR instead of training them again",
+    )
+    args = parser.parse_args()
+    runs_dir = args.reuse or args.out
+    n_seeds = len(args.seeds.split(","))
+    budget = [f"collector.total_frames={args.frames}"]
+    for env, env_overrides in ENVS.items():
+        for setting, overrides in SETTINGS.items():
+            label = f"{env}, {setting}"
+            sweep_dir = runs_dir / sweep_name(env, setting)
+            if args.reuse and is_complete(sweep_dir, n_seeds):
+                print(f"[{label}] reusing {sweep_dir}")
+                continue
+            run_sweep(
+                label,
+                sweep_dir,
+                [*env_overrides, *overrides, *budget, *args.extra.split()],
+                args.seeds,
+                args.jobs,
+            )
+
+    results = [
+        Result(env, setting, find_runs(runs_dir / sweep_name(env, setting)))
+        for env in ENVS
+        for setting in SETTINGS
+    ]
+    print()
+    print(table(results))
+    print()
+    by_key = {(r.env, r.setting): r for r in results}
+    for env in ENVS:
+        curves = {
+            setting: [training_collisions(run) for run in by_key[env, setting].runs]
+            for setting in SETTINGS
+        }
+        path = plot_learning_curves(
+            curves,
+            args.out / f"cumulative_collisions_{env}.png",
+            ylabel=f"cumulative collisions during training, {env}",
+        )
+        print(f"cumulative collisions plot: {path}")
+    print()
+    for env in ENVS:
+        for met, line in checks(by_key[env, SAFE], by_key[env, MADDPG]):
+            print(f"{'PASS' if met else 'MISS'}  {line}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The measurements of benchmarks/safety_cost.py and the summaries of benchmarks/safety.py."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import safety  # noqa: E402
+import safety_cost  # noqa: E402
+
+from torchrl_safe_marl.report import Run  # noqa: E402
+
+TINY_ROUNDS = [
+    "env.num_envs=4",
+    "collector.frames_per_batch=100",
+    "buffer.batch_size=32",
+    "buffer.size=1000",
+    "train.updates_per_batch=2",
+    "safety.pretrain.episodes=8",
+    "safety.pretrain.epochs=2",
+]
+
+
+@pytest.fixture(autouse=True)
+def single_thread():
+    """Small tensors run an order of magnitude faster on one intra-op thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _change(problems: safety_cost.Problems, action: torch.Tensor) -> torch.Tensor:
+    return safety_cost._linear(problems.grad, problems.partner, action)
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+@pytest.mark.parametrize("fraction", [0.1, 0.6])
+def test_random_problems_have_the_stated_active_fraction_and_are_feasible(
+    coupled: bool, fraction: float
+) -> None:
+    problems = safety_cost.random_problems(3000, fraction, coupled=coupled, seed=0)
+    assert problems.action.shape == (1000, 3, 2) and problems.constraint.shape == (1000, 3, 4)
+    assert problems.active.float().mean().item() == pytest.approx(fraction, abs=0.02)
+    excess = problems.constraint + _change(problems, problems.action)
+    assert torch.equal(excess > 0, problems.active)
+    assert (problems.partner >= 0).any() if coupled else (problems.partner == -1).all()
+
+
+def test_projection_rates_are_positive_and_the_qp_results_satisfy_the_constraints() -> None:
+    rates = safety_cost.projection_rates(rows=60, seconds=0.01, repeats=1)
+    assert len(rates) == len(safety_cost.REGIMES) * 4
+    assert all(r.rows_per_s > 0 and r.rows == 60 for r in rates)
+    hard = [r for r in rates if r.method == "QP, hard"]
+    assert all(r.max_violation < 1e-4 for r in hard)
+
+    per_agent, joint = safety_cost.problem_sets(60)["dense"]
+    calls = safety_cost.projections(per_agent, joint)
+    action, constraint, grad = per_agent.flat()
+    for method in ("QP, hard", f"QP, soft (ρ={safety_cost.RHO:g})"):
+        out = calls[method]().action
+        assert out.abs().max() <= 1 + 1e-6
+        assert (constraint + (grad * out.unsqueeze(-2)).sum(-1)).max() < 1e-3, method
+    joint_out = calls[f"joint QP, N={safety_cost.N_AGENTS}, soft"]().action
+    assert (joint.constraint + _change(joint, joint_out)).max() < 1e-2
+    closed = calls["closed form (Dalal prop. 1)"]().action
+    untouched = ~per_agent.active.flatten(0, 1).any(-1)
+    assert torch.equal(closed[untouched], action[untouched])
+
+
+def test_layer_share_times_the_layer_inside_the_rounds() -> None:
+    shares = safety_cost.layer_share(TINY_ROUNDS, rounds=2)
+    safe, plain = shares.values()
+    assert len(safe.rounds) == len(plain.rounds) == 2
+    assert all(r.update_s > 0 for r in safe.rounds + plain.rounds)  # the timed rounds train
+    assert all(0 < r.layer_s < r.collect_s <= r.round_s for r in safe.rounds)
+    assert all(r.layer_s == 0 for r in plain.rounds)
+    assert 0 < safe.layer_share < 1
+
+
+def _run(collisions: list[float], episodes: list[float], eval_collisions: float) -> Run:
+    frames = np.arange(1, len(collisions) + 1) * 1000
+    return Run(
+        Path("run"),
+        "default",
+        0,
+        {
+            "train/collisions": (frames, np.asarray(collisions)),
+            "train/episodes": (frames, np.asarray(episodes)),
+            "eval/collisions": (frames[-1:], np.asarray([eval_collisions])),
+            "eval/episode_reward": (frames[-1:], np.asarray([-30.0])),
+            "train/frames_per_s": (frames, np.full(len(frames), 100.0)),
+        },
+    )
+
+
+def test_training_collisions_accumulate_mean_times_episodes() -> None:
+    run = _run([2.0, 1.0, 0.5], [50, 50, 100], 0.3)
+    frames, total = safety.training_collisions(run)
+    np.testing.assert_array_equal(frames, [0, 1000, 2000, 3000])
+    np.testing.assert_allclose(total, [0, 100, 150, 200])
+    assert safety.collisions_per_episode(run) == pytest.approx(200 / 200)
+
+
+def test_checks_compare_safe_maddpg_with_maddpg() -> None:
+    baseline = safety.Result("navigation", safety.MADDPG, [_run([2.0], [50], 1.0)])
+    safe = safety.Result("navigation", safety.SAFE, [_run([0.2], [50], 0.05)])
+    met = [ok for ok, _ in safety.checks(safe, baseline)]
+    assert met == [True, True, True]  # 95 % and 90 % fewer collisions, the same reward
+    worse = safety.Result("navigation", safety.SAFE, [_run([0.5], [50], 0.2)])
+    assert [ok for ok, _ in safety.checks(worse, baseline)] == [False, False, True]
+    assert "–" in safety.table([baseline]) and "1.00 ± 0.00" in safety.table([baseline])
