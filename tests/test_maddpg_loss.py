@@ -420,3 +420,24 @@ def test_loss_trains_on_a_pettingzoo_simple_spread_rollout():
     assert not (loss.actor_network_params.detach() == before).all()
     action = actor(rollout.clone())["agent", "action"]
     assert action.min() >= 0.0 and action.max() <= 1.0
+
+
+def test_fused_soft_update_matches_torchrl_soft_update():
+    from torchrl_safe_marl.objectives import FusedSoftUpdate
+
+    losses = [_loss(*_networks(seed=0)) for _ in range(2)]
+    updaters = [SoftUpdate(losses[0], tau=0.2), FusedSoftUpdate(losses[1], tau=0.2)]
+    for loss in losses:
+        torch.manual_seed(3)
+        _perturb_(loss.actor_network_params)
+        _perturb_(loss.value_network_params)
+    for _ in range(3):
+        for updater in updaters:
+            updater.step()
+    for name in ("target_actor_network_params", "target_value_network_params"):
+        reference, fused = (getattr(loss, name) for loss in losses)
+        for key, value in reference.items(True, True):
+            torch.testing.assert_close(fused.get(key), value)
+    online = losses[1].actor_network_params.get(ACTOR_WEIGHT)
+    target = losses[1].target_actor_network_params.get(ACTOR_WEIGHT)
+    assert not torch.allclose(online, target)  # three steps of τ = 0.2 leave a gap
