@@ -31,15 +31,21 @@ a bound on the multipliers). A sample is solved when the natural residual
 at once the constraint violation, the complementary slackness and the multipliers'
 sign, while stationarity ``x − x̃ + Gᵀλ + μ = 0`` (``μ`` the box multipliers) holds
 exactly by construction of ``x(λ)``. The solver tries, in order: ``λ = 0`` (no
-constraint active: ``x = clip(x̃)``), Dalal's single-constraint multipliers, and a
-batched interior-point method whose identified active set is solved exactly; solved
-samples leave the working set, so the cost is driven by the agents whose
-constraints are active.
+constraint active: ``x = clip(x̃)``); for large working sets, Dalal's
+single-constraint multipliers; for small ones (the few agents of one env step whose
+constraints are active, with a small action dimension), every active set of the
+rows and the box, solved exactly and all at once, first without and then with
+multipliers at ``ρ``; and for what is left a batched interior-point method whose
+identified active set is solved exactly. Solved samples leave the working set, so
+the cost is driven by the agents whose constraints are active, and a call on one
+env step runs a fixed, small number of tensor operations.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import itertools
 import math
 from collections.abc import Iterator
 from typing import NamedTuple
@@ -61,6 +67,7 @@ DEFAULT_MAX_ITER = 100
 _DIVERGED = 1e10
 _TINY = 1e-200
 _POLISH_BELOW = 1e-3
+_ENUMERATION_BUDGET = 1 << 13  # candidate active sets tried at once, over all problems
 
 
 class ProjectionResult(NamedTuple):
@@ -537,13 +544,16 @@ def solve_box_qp(
     """Solve ``min ½‖x − x̃‖² [+ ρ Σ ε] s.t. Gx ≤ h [+ ε], ε ≥ 0, low ≤ x ≤ high``, batched.
 
     Samples already solved by ``x = clip(x̃)`` (no constraint active) are returned as
-    they are. The others go through a batched interior-point method
-    (:class:`_InteriorPoint`, computed in float64) until its residuals fall below
-    ``tol²``; converged samples leave the working set. The multipliers are then
-    refined by solving the KKT system of the identified active set exactly
-    (:meth:`_Problem.polish`), kept where that lowers the natural residual of the
-    dual ``max_{0 ≤ λ ≤ ρ} d(λ)``, ``d(λ) = min_{low ≤ x ≤ high} ½‖x − x̃‖² + λᵀ(Gx − h)``.
-    The returned point is ``x(λ) = clip(x̃ − Gᵀλ)``, so stationarity with the box
+    they are. When the others are few enough (``_ENUMERATION_BUDGET`` candidates in
+    all), every active set is tried at once (:func:`_enumerate_active_sets`), else
+    Dalal's single-constraint multipliers first (:func:`_single_constraint`); each
+    stage keeps the samples it solves. What remains goes through a batched
+    interior-point method (:class:`_InteriorPoint`, computed in float64) until its
+    residuals fall below ``tol²``; converged samples leave the working set. Its
+    multipliers are then refined by solving the KKT system of the identified active
+    set exactly (:meth:`_Problem.polish`), kept where that lowers the natural residual
+    of the dual ``max_{0 ≤ λ ≤ ρ} d(λ)``,
+    ``d(λ) = min_{low ≤ x ≤ high} ½‖x − x̃‖² + λᵀ(Gx − h)``. The returned point is ``x(λ) = clip(x̃ − Gᵀλ)``, so stationarity with the box
     multipliers ``μ = x̃ − Gᵀλ − x`` holds exactly, and the residual returned is that
     natural residual (constraint units).
 
@@ -587,9 +597,19 @@ def solve_box_qp(
         lam_out = problem.offset.new_zeros(num_problems, n_rows)
         residual_out = problem.residual(lam_out, upper)
         active = torch.nonzero(residual_out > tol).squeeze(-1)
-        if active.numel() > 0:
+        n_candidates = _num_active_sets(n_rows, reference.shape[-1], False)
+        if active.numel() * n_candidates > _ENUMERATION_BUDGET:
             # one active constraint: Dalal's closed form is then the solution
             lam, residual = _single_constraint(problem.select(active), upper)
+            lam_out[active], residual_out[active] = lam, residual
+            active = active[residual > tol]
+        for saturated in (False, True) if math.isfinite(upper) else (False,):
+            if active.numel() == 0:
+                break
+            solved = _solve_by_enumeration(problem.select(active), upper, saturated)
+            if solved is None:
+                continue
+            lam, residual = solved
             lam_out[active], residual_out[active] = lam, residual
             active = active[residual > tol]  # the working set
         if active.numel() > 0:
@@ -672,6 +692,162 @@ def _single_constraint(problem: _Problem, upper: float) -> tuple[Tensor, Tensor]
     best = residual.argmin(-1, keepdim=True)  # [P, 1]
     lam = candidates.gather(1, best.unsqueeze(-1).expand(-1, 1, candidates.shape[-1]))
     return lam.squeeze(1), residual.gather(1, best).squeeze(1)
+
+
+def _num_active_sets(n_rows: int, n_dims: int, saturated: bool) -> int:
+    """How many candidates :func:`_active_sets` lists (without building them)."""
+    total = 0
+    for n_fixed in range(n_dims + 1):
+        sides = math.comb(n_dims, n_fixed) * 2**n_fixed
+        for n_eq in range(min(n_dims - n_fixed, n_rows) + 1):
+            total += sides * math.comb(n_rows, n_eq) * (2 ** (n_rows - n_eq) if saturated else 1)
+    return total
+
+
+@functools.lru_cache(maxsize=64)
+def _active_sets(
+    n_rows: int, n_dims: int, saturated: bool, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Every candidate active set of a box QP with ``M`` rows in ``D`` variables.
+
+    The rows are those of ``G' = [G; I; −I]``, the ``M`` constraints followed by the
+    upper and the lower bound of each coordinate. A candidate takes as equalities at
+    most ``D`` of them, never both bounds of a coordinate (a basic dual solution has
+    linearly independent active rows) and, when ``saturated``, puts any subset of the
+    other constraint rows at ``λ = ρ`` (their slack positive).
+
+    Returns:
+        ``slots`` ``[C, D]`` int64, the equality rows padded with ``M + 2D`` (a zero
+        row); ``padding`` ``[C, D, D]``, ones on the diagonal of the empty slots; and
+        ``at_upper`` ``[C, M]`` bool.
+    """
+    n_total = n_rows + 2 * n_dims
+    slots, at_upper = [], []
+    for size in range(min(n_dims, n_total) + 1):
+        for subset in itertools.combinations(range(n_total), size):
+            coordinates = [k - n_rows for k in subset if k >= n_rows]
+            if len({d % n_dims for d in coordinates}) < len(coordinates):
+                continue  # both bounds of one coordinate
+            rest = [k for k in range(n_rows) if k not in subset]
+            for n_up in range(len(rest) + 1 if saturated else 1):
+                for up in itertools.combinations(rest, n_up):
+                    slots.append([*subset, *[n_total] * (n_dims - size)])
+                    at_upper.append([k in up for k in range(n_rows)])
+    slots_t = torch.tensor(slots, dtype=torch.long, device=device).view(-1, n_dims)
+    padding = torch.diag_embed((slots_t == n_total).to(torch.float64))
+    at_upper_t = torch.tensor(at_upper, dtype=torch.bool, device=device).view(-1, n_rows)
+    return slots_t, padding, at_upper_t
+
+
+def _solve_small(matrix: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """Gaussian elimination of a batch of small positive definite systems.
+
+    Unrolled over the ``S`` pivots, so a batch of tiny systems costs ``O(S)`` tensor
+    operations rather than one factorisation call per system.
+
+    Args:
+        matrix: ``[*, S, S]``, symmetric positive semi-definite.
+        rhs: ``[*, S]``.
+
+    Returns:
+        the solution ``[*, S]`` and whether every pivot was clear of zero ``[*]``.
+    """
+    size = matrix.shape[-1]
+    scale = matrix.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True).clamp_min(1.0)
+    system = torch.cat([matrix, rhs.unsqueeze(-1)], dim=-1)  # [*, S, S + 1]
+    pivots = []
+    for i in range(size):
+        pivots.append(system[..., i, i : i + 1])
+        row = system[..., i, :] / pivots[-1]
+        system = system - system[..., :, i : i + 1] * row.unsqueeze(-2)
+        system[..., i, :] = row
+    regular = (torch.cat(pivots, dim=-1) > 1e-12 * scale).all(-1)
+    return system[..., :, size], regular
+
+
+def _enumerate_active_sets(
+    problem: _Problem, upper: float, saturated: bool
+) -> tuple[Tensor, Tensor]:
+    """The exact solution found by trying every active set (small ``M`` and ``D``).
+
+    For each candidate of :func:`_active_sets`, with equality rows ``S`` of ``G'``
+    and saturated rows ``U``, ``x = x̂ − G'_Sᵀν`` with ``x̂ = x̃ − ρ G_Uᵀ1`` and
+    ``(G'_S G'_Sᵀ) ν = G'_S x̂ − h'_S``; its constraint multipliers ``λ`` (``ν`` on
+    ``S``, ``ρ`` on ``U``) are scored by the natural residual at
+    ``x(λ) = clip(x̃ − Gᵀλ)``. The QP being strictly convex, a candidate with a zero
+    residual gives its unique solution, and a basic optimal dual solution is always
+    among the candidates. Candidates with a singular system or an infinite bound
+    among their equalities are skipped.
+
+    Returns:
+        the multipliers (of the best candidate) ``[P, M]`` and their natural residual
+        ``[P]``.
+    """
+    matrix, offset = problem.matrix, problem.offset
+    n_problems, n_rows, n_dims = matrix.shape
+    slots, padding, at_upper = _active_sets(n_rows, n_dims, saturated, matrix.device)
+    eye = torch.eye(n_dims, dtype=matrix.dtype, device=matrix.device).expand(n_problems, -1, -1)
+    extended = torch.cat([matrix, eye, -eye, matrix.new_zeros(n_problems, 1, n_dims)], dim=1)
+    extended_offset = torch.cat(
+        [offset, problem.high, -problem.low, offset.new_zeros(n_problems, 1)], dim=1
+    )
+    rows, rows_offset = extended[:, slots], extended_offset[:, slots]  # [P, C, S, D], [P, C, S]
+    fixed = torch.where(at_upper, upper, 0.0).to(matrix.dtype)  # [C, M]
+    moved = problem.reference.unsqueeze(1) - fixed @ matrix  # [P, C, D], x̂
+    gram = rows @ rows.transpose(-1, -2) + padding.to(matrix.dtype)  # [P, C, S, S]
+    usable = torch.isfinite(rows_offset).all(-1)  # [P, C]
+    excess = (rows @ moved.unsqueeze(-1)).squeeze(-1) - rows_offset
+    solution, regular = _solve_small(gram, torch.where(usable.unsqueeze(-1), excess, 0.0))
+    usable &= regular
+    multipliers = solution.new_zeros(n_problems, slots.shape[0], n_rows + 2 * n_dims + 1)
+    multipliers = multipliers.scatter(-1, slots.expand(n_problems, -1, -1), solution)
+    lam = (multipliers[..., :n_rows] + fixed).clamp(0.0, upper)  # [P, C, M]
+    lam = torch.where(usable.unsqueeze(-1), lam, 0.0)
+    x = problem.reference.unsqueeze(1) - lam @ matrix
+    x = torch.clamp(x, problem.low.unsqueeze(1), problem.high.unsqueeze(1))
+    grad = x @ matrix.transpose(-1, -2) - offset.unsqueeze(1)  # [P, C, M]
+    residual = (lam - (lam + grad).clamp(0.0, upper)).abs().amax(-1)  # [P, C]
+    residual = torch.where(usable, residual, math.inf)
+    best_residual, best = residual.min(-1)  # [P]
+    lam = lam[torch.arange(n_problems, device=matrix.device), best]
+    return lam, best_residual
+
+
+def _solve_by_enumeration(
+    problem: _Problem, upper: float, saturated: bool
+) -> tuple[Tensor, Tensor] | None:
+    """:func:`_enumerate_active_sets` on the rows that can bind, for small working sets.
+
+    A row with ``max_{low ≤ x ≤ high} g_kᵀx < h_k`` holds strictly at every point of
+    the box, so its multiplier is zero: such rows are moved behind the others and
+    left out, the candidates being those of the largest number ``m`` of rows that
+    can bind in one problem.
+
+    Returns:
+        the multipliers ``[P, M]`` and their natural residual ``[P]``, or ``None``
+        when the problems have more than ``_ENUMERATION_BUDGET`` candidates in all
+        (the interior-point method is then cheaper per problem).
+    """
+    matrix, (n_problems, _, n_dims) = problem.matrix, problem.matrix.shape
+    high, low = problem.high.unsqueeze(-2), problem.low.unsqueeze(-2)
+    reach = torch.where(matrix > 0, matrix * high, torch.where(matrix < 0, matrix * low, 0.0))
+    can_bind = reach.sum(-1) >= problem.offset  # [P, M]
+    n_rows = int(can_bind.sum(-1).max())
+    if n_rows == 0:
+        lam = torch.zeros_like(problem.offset)
+        return lam, problem.residual(lam, upper)
+    if n_problems * _num_active_sets(n_rows, n_dims, saturated) > _ENUMERATION_BUDGET:
+        return None
+    if n_rows == problem.offset.shape[-1]:
+        return _enumerate_active_sets(problem, upper, saturated)
+    order = torch.argsort(can_bind.to(torch.int8), dim=-1, descending=True, stable=True)
+    order = order[:, :n_rows]  # [P, m], the rows that can bind first
+    reduced = problem._replace(
+        matrix=matrix.gather(1, order.unsqueeze(-1).expand(-1, -1, n_dims)),
+        offset=problem.offset.gather(1, order),
+    )
+    lam, residual = _enumerate_active_sets(reduced, upper, saturated)
+    return torch.zeros_like(problem.offset).scatter(1, order, lam), residual
 
 
 def _best_multipliers(
