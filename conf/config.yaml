@@ -4,21 +4,17 @@
 #   python -m torchrl_safe_marl.train -m exploration=ou,gaussian,param_noise seed=0,1,2
 defaults:
   - env: navigation          # conf/env/<scenario>.yaml
-  - algo: maddpg             # maddpg | iddpg
+  - collector: sync          # sync | multi_sync (worker processes)
   - critic: centralized      # centralized | independent | knn
   - exploration: gaussian    # gaussian | ou | param_noise | none
   - safety: "off"            # off (the safety layer is configured in conf/safety/)
   - logger: tensorboard      # tensorboard | csv | none
+  - algo: maddpg             # maddpg | iddpg | reinforce (after the groups reinforce overrides)
   - _self_
 
 seed: 0                      # seeds torch, the envs and the replay buffer sampling
 device: cpu                  # where the networks and the update run
 torch_threads: 1             # intra-op threads; small MLPs run fastest on one
-
-collector:
-  frames_per_batch: 1000     # env frames (worlds × steps) collected between training rounds
-  total_frames: 1_500_000    # frames of the whole run
-  init_random_frames: 10_000 # uniformly random actions first, to fill the buffer
 
 buffer:
   size: 1_000_000            # replay capacity in frames (MADDPG: 1e6)

@@ -54,6 +54,7 @@ def test_launcher_configs_compose(launcher: str, target: str) -> None:
 
 
 def test_tiny_multirun_runs_and_the_report_reads_it_back(tmp_path: Path) -> None:
+    """MADDPG, independent DDPG and REINFORCE, one seed, a few hundred frames each."""
     import subprocess
     import sys
 
@@ -62,7 +63,7 @@ def test_tiny_multirun_runs_and_the_report_reads_it_back(tmp_path: Path) -> None
     tiny = [
         "collector.total_frames=200",
         "collector.frames_per_batch=100",
-        "collector.init_random_frames=100",
+        "collector.init_random_frames=0",  # reinforce, in the study, takes no random warm-up
         "env.num_envs=4",
         "buffer.size=1000",
         "buffer.batch_size=32",
@@ -83,5 +84,6 @@ def test_tiny_multirun_runs_and_the_report_reads_it_back(tmp_path: Path) -> None
     ]
     subprocess.run(command, check=True, cwd=CONF.parent, capture_output=True)
     table = report.main([str(tmp_path)])
-    assert "+algo_critic=iddpg_independent" in table and "+algo_critic=maddpg_centralized" in table
+    for setting in ("maddpg_centralized", "iddpg_independent", "reinforce_independent"):
+        assert f"+algo_critic={setting}" in table
     assert (tmp_path / "report.md").is_file() and (tmp_path / "eval_episode_reward.png").is_file()

@@ -49,7 +49,7 @@ def _group_options(group: str) -> list[str]:
 
 GROUP_OPTIONS = [
     (group, option)
-    for group in ("env", "algo", "critic", "exploration", "safety", "logger")
+    for group in ("env", "collector", "algo", "critic", "exploration", "safety", "logger")
     for option in _group_options(group)
 ]
 
@@ -72,6 +72,9 @@ def test_every_config_group_option_composes(group: str, option: str) -> None:
         (["collector.frames_per_batch=1001"], "collector.frames_per_batch"),
         (["algo.gamma=1.5"], "algo.gamma"),
         (["exploration.kind=boltzmann"], "exploration.kind='boltzmann'"),
+        (["collector.kind=async"], "collector.kind='async'"),
+        (["collector=multi_sync", "collector.num_workers=3"], "collector.num_workers=3"),
+        (["collector=multi_sync", "collector.num_workers=0"], "collector.num_workers"),
     ],
 )
 def test_bad_config_fails_early_naming_the_key(

@@ -1,8 +1,10 @@
 """Hydra entry point: ``python -m torchrl_safe_marl.train [overrides]``.
 
-Composes ``conf/config.yaml``, builds the env, policy, critic and loss, and runs
-collection and training rounds with periodic evaluation and checkpoints. TensorBoard
-curves go to ``<run_dir>/tensorboard`` and checkpoints to ``<run_dir>/checkpoints``.
+Composes ``conf/config.yaml`` and runs the loop of ``cfg.algo``: off-policy (MADDPG,
+independent DDPG: replay buffer, exploration noise, target networks; here) or
+on-policy (REINFORCE: :mod:`torchrl_safe_marl.training.on_policy`), each with periodic
+evaluation and checkpoints. TensorBoard curves go to ``<run_dir>/tensorboard`` and
+checkpoints to ``<run_dir>/checkpoints``.
 """
 
 from __future__ import annotations
@@ -14,13 +16,14 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
 
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_safe_marl.training.config import validate
+from torchrl_safe_marl.training.config import ON_POLICY_ALGOS, validate
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
+from torchrl_safe_marl.training.on_policy import train_on_policy
+from torchrl_safe_marl.training.progress import advance, print_summary, progress_bar
 from torchrl_safe_marl.training.update import gradient_step
 
 
@@ -30,6 +33,13 @@ def train(cfg: DictConfig) -> dict[str, float]:
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    if cfg.algo.name in ON_POLICY_ALGOS:
+        return train_on_policy(cfg)
+    return train_off_policy(cfg)
+
+
+def train_off_policy(cfg: DictConfig) -> dict[str, float]:
+    """MADDPG or independent DDPG: collection and replay rounds; the final eval metrics."""
     run_dir = Path(cfg.run_dir)
     env = builders.build_env(cfg, seed=cfg.seed)
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
@@ -83,13 +93,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     max_steps = cfg.env.max_steps
     next_eval = counters["frames"] + cfg.eval.interval_frames
     next_checkpoint = counters["frames"] + cfg.checkpoint.interval_frames
-    progress = tqdm(
-        total=cfg.collector.total_frames,
-        initial=counters["frames"],
-        disable=not cfg.progress_bar,
-        unit="frames",
-        dynamic_ncols=True,
-    )
+    progress = progress_bar(cfg, counters["frames"])
     stats = {}
     start = time.perf_counter()
     for batch in collector:
@@ -130,24 +134,12 @@ def train(cfg: DictConfig) -> dict[str, float]:
         if counters["frames"] >= next_checkpoint:
             checkpoint()
             next_checkpoint += cfg.checkpoint.interval_frames
-        progress.update(frames)
-        postfix = {"train_reward": episodes.get("episode_reward", float("nan"))}
-        if stats:
-            postfix["eval_reward"] = stats["episode_reward"]
-        progress.set_postfix({k: f"{v:.1f}" for k, v in postfix.items()})
+        advance(progress, frames, episodes, stats)
     progress.close()
     collector.shutdown()
     stats = evaluate(eval_env, eval_policy, group, max_steps)
     log_scalars(logger, "eval", stats, counters["frames"])
-    path = checkpoint()
-    print(
-        f"final deterministic evaluation over {cfg.eval.episodes} episodes: "
-        + ", ".join(f"{k}={v:.2f}" for k, v in stats.items())
-    )
-    print(f"run directory:   {run_dir}")
-    if cfg.logger.backend == "tensorboard":
-        print(f"TensorBoard:     tensorboard --logdir {run_dir / 'tensorboard'}")
-    print(f"checkpoint:      {path}")
+    print_summary(cfg, stats, checkpoint())
     return stats
 
 

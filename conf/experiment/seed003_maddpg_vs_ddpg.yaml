@@ -1,7 +1,9 @@
 # @package _global_
-# Seeds 001 and 003: MADDPG (centralized critic) against independent DDPG learners.
+# Seeds 001 and 003: MADDPG (centralized critic) against independent DDPG learners and
+# against the single-agent policy-gradient baseline (REINFORCE with a state-value
+# baseline, on-policy; its collector defaults come with algo=reinforce).
 hydra:
   sweeper:
     params:
-      +algo_critic: maddpg_centralized,iddpg_independent
+      +algo_critic: maddpg_centralized,iddpg_independent,reinforce_independent
       seed: 0,1,2

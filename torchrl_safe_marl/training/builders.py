@@ -3,26 +3,42 @@
 Each function turns one config group into TorchRL objects: the env
 (``cfg.env``), the policy (actor + ``cfg.exploration`` + ``cfg.safety``), the critic
 (``cfg.critic``), the loss and its target updater (``cfg.algo``), the optimisers,
-the collector and the replay buffer.
+the collector (``cfg.collector``) and the replay buffer; for ``algo=reinforce`` the
+stochastic actor, the state-value baseline and the REINFORCE loss.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import partial
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.collectors import Collector
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torch import nn
+from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
-from torchrl.objectives import SoftUpdate, ValueEstimators
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TruncatedNormal, ValueOperator
+from torchrl.objectives import ReinforceLoss, SoftUpdate, ValueEstimators
 
 from torchrl_safe_marl.envs import ParticleEnv, make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
-from torchrl_safe_marl.modules import make_actor, make_critic, make_exploration
-from torchrl_safe_marl.objectives import MADDPGLoss
+from torchrl_safe_marl.modules import (
+    action_bounds_from_spec,
+    make_actor,
+    make_critic,
+    make_exploration,
+)
+from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
 from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
 from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
 
@@ -239,25 +255,37 @@ def build_loss(
         policy_reg_coef=cfg.algo.policy_reg_coef,
     )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.algo.gamma)
-    return loss, SoftUpdate(loss, tau=cfg.algo.tau)
+    return loss, FusedSoftUpdate(loss, tau=cfg.algo.tau)
 
 
 def build_optimizers(cfg: DictConfig, loss: MADDPGLoss) -> dict[str, torch.optim.Optimizer]:
-    """One Adam optimiser for the actors and one for the critics."""
+    """One Adam optimiser for the actors and one for the critics.
+
+    ``fused=True``: one kernel updates all of a network's parameters, where the
+    default loops over them (a tenth of a gradient step for these small networks).
+    """
     return {
         "actor": torch.optim.Adam(
-            loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor
+            loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor, fused=True
         ),
         "critic": torch.optim.Adam(
-            loss.value_network_params.values(True, True), lr=cfg.algo.lr_critic
+            loss.value_network_params.values(True, True), lr=cfg.algo.lr_critic, fused=True
         ),
     }
 
 
 def build_collector(
     cfg: DictConfig, env: EnvBase, policy: TensorDictModuleBase, frames_done: int
-) -> Collector:
-    """TorchRL collector over the batched env, for the frames still to collect.
+) -> BaseCollector:
+    """TorchRL collector of ``cfg.collector`` for the frames still to collect.
+
+    ``sync``: a :class:`~torchrl.collectors.Collector` over ``env`` in this process.
+    ``multi_sync``: a :class:`~torchrl.collectors.MultiSyncCollector` over
+    ``cfg.collector.num_workers`` processes, each with its own batched env built from
+    the config (``env`` itself is not stepped) and seeded from
+    :func:`worker_seeds`; a batch is the ``frames_per_batch / num_workers`` frames
+    of every worker concatenated along the worlds, ``[num_workers · num_envs, T]``,
+    and each worker takes its share of the random warm-up frames.
 
     The collector's uniformly random warm-up actions bypass the policy, and so the
     safety layer in it: with the layer on, the warm-up frames are collected by the
@@ -266,14 +294,33 @@ def build_collector(
     init_random = max(cfg.collector.init_random_frames - frames_done, 0)
     if cfg.safety.enabled:
         init_random = 0
-    return Collector(
-        env,
-        policy,
-        frames_per_batch=cfg.collector.frames_per_batch,
-        total_frames=cfg.collector.total_frames - frames_done,
-        init_random_frames=init_random or None,
-        auto_register_policy_transforms=False,
+    common = {
+        "frames_per_batch": cfg.collector.frames_per_batch,
+        "total_frames": cfg.collector.total_frames - frames_done,
+        "auto_register_policy_transforms": False,
+    }
+    if cfg.collector.kind == "sync":
+        return Collector(env, policy, init_random_frames=init_random or None, **common)
+    workers = cfg.collector.num_workers
+    env_cfg = OmegaConf.create(
+        {"env": OmegaConf.to_container(cfg.env, resolve=True), "device": cfg.device}
     )
+    return MultiSyncCollector(
+        [partial(build_env, env_cfg, seed=seed) for seed in worker_seeds(cfg.seed, workers)],
+        policy,
+        init_random_frames=-(-init_random // workers) or None,
+        cat_results=0,
+        num_threads=cfg.torch_threads,
+        num_sub_threads=cfg.torch_threads,
+        **common,
+    )
+
+
+def worker_seeds(seed: int, num_workers: int) -> list[int]:
+    """Distinct env seeds of the collector workers of a run, spawned from its ``seed``."""
+    return [
+        int(child.generate_state(1)[0]) for child in np.random.SeedSequence(seed).spawn(num_workers)
+    ]
 
 
 def replay_keys(env: EnvBase) -> list:
@@ -300,3 +347,126 @@ def build_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
         sampler=RandomSampler(),
         batch_size=cfg.buffer.batch_size,
     )
+
+
+def build_stochastic_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
+    r"""The REINFORCE policy :math:`\pi_\theta(a_i \mid o_i)`, each agent on its own observation.
+
+    A :class:`~torchrl.modules.MultiAgentMLP` (``cfg.algo.num_cells``,
+    ``cfg.algo.share_params``) maps :math:`o_i` to :math:`(\mu_i, \sigma_i)`, and
+
+    .. math::
+        a_i = \mathrm{low} + (\mathrm{high} - \mathrm{low}) \frac{\tanh(z_i) + 1}{2},
+        \qquad z_i \sim \mathcal{N}(\mu_i, \sigma_i^2)
+
+    (TorchRL's :class:`~torchrl.modules.TanhNormal`); the deterministic action of
+    evaluation is the distribution's mode.
+    """
+    agents = agents_of(env)
+    group = agents.group
+    network = MultiAgentMLP(
+        agents.observation_dim,
+        agents.action_dim,
+        agents.n_agents,
+        centralized=False,
+        share_params=cfg.algo.share_params,
+        num_cells=list(cfg.algo.num_cells),
+        device=cfg.device,
+    )
+    low, high = action_bounds_from_spec(env.full_action_spec[group, "action"])
+    return ProbabilisticActor(
+        TensorDictModule(
+            nn.Sequential(
+                network,
+                AddStateIndependentNormalScale(
+                    agents.action_dim,
+                    scale_mapping="exp",
+                    init_value=math.log(cfg.algo.init_scale),
+                    device=cfg.device,
+                ),
+            ),
+            in_keys=[(group, "observation")],
+            out_keys=[(group, "loc"), (group, "scale")],
+        ),
+        in_keys=[(group, "loc"), (group, "scale")],
+        out_keys=[(group, "action")],
+        distribution_class=TruncatedNormal,
+        distribution_kwargs={
+            "low": low.to(cfg.device),
+            "high": high.to(cfg.device),
+            "tanh_loc": True,
+            "upscale": 1.0,
+        },
+    )
+
+
+def build_state_value(cfg: DictConfig, env: EnvBase) -> ValueOperator:
+    r"""The REINFORCE baseline :math:`V_\phi(o_i)`: the agent's own observation only.
+
+    Sized by the independent critic's config (``cfg.critic.num_cells``,
+    ``cfg.critic.share_params``).
+    """
+    agents = agents_of(env)
+    network = MultiAgentMLP(
+        agents.observation_dim,
+        1,
+        agents.n_agents,
+        centralized=False,
+        share_params=cfg.critic.share_params,
+        num_cells=list(cfg.critic.num_cells),
+        device=cfg.device,
+    )
+    return ValueOperator(
+        network,
+        in_keys=[(agents.group, "observation")],
+        out_keys=[(agents.group, "state_value")],
+    )
+
+
+def build_reinforce_loss(
+    cfg: DictConfig, env: EnvBase, actor: ProbabilisticActor, value: ValueOperator
+) -> ReinforceLoss:
+    r"""TorchRL's :class:`~torchrl.objectives.ReinforceLoss` on every agent's own reward.
+
+    .. math::
+        L_\pi = -\,\mathbb{E}\big[\log \pi_\theta(a_{i,t} \mid o_{i,t})\, \hat A_{i,t}\big],
+        \qquad L_V = \mathbb{E}\,\ell\big(V_\phi(o_{i,t}),\, \hat G_{i,t}\big)
+
+    with advantages :math:`\hat A` from TorchRL's GAE(γ, λ) estimator
+    (``cfg.algo.gamma``, ``cfg.algo.lmbda``; λ = 1 gives the discounted return minus
+    the baseline, :math:`\hat A_{i,t} = \sum_k \gamma^k r_{i,t+k} - V_\phi(o_{i,t})`,
+    bootstrapped from :math:`V_\phi` where an episode is truncated), normalised over
+    the batch when ``cfg.algo.normalize_advantage`` is set.
+    """
+    group = agents_of(env).group
+    loss = ReinforceLoss(actor, value, loss_critic_type=cfg.algo.loss_critic_type)
+    loss.set_keys(
+        action=(group, "action"),
+        reward=(group, "reward"),
+        done=(group, "done"),
+        terminated=(group, "terminated"),
+        value=(group, "state_value"),
+        advantage=(group, "advantage"),
+        value_target=(group, "value_target"),
+    )
+    loss.make_value_estimator(
+        ValueEstimators.GAE,
+        gamma=cfg.algo.gamma,
+        lmbda=cfg.algo.lmbda,
+        average_gae=cfg.algo.normalize_advantage,
+    )
+    return loss
+
+
+def build_reinforce_optimizers(
+    cfg: DictConfig, loss: ReinforceLoss
+) -> dict[str, torch.optim.Optimizer]:
+    """One Adam optimiser for the policy and one for the state-value baseline."""
+    return {
+        "actor": torch.optim.Adam(
+            loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor
+        ),
+        "critic": torch.optim.Adam(
+            loss.critic_network_params.values(True, True), lr=cfg.algo.lr_critic
+        ),
+    }

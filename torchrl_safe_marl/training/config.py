@@ -7,9 +7,12 @@ from omegaconf import DictConfig
 from torchrl_safe_marl.envs import SCENARIOS
 from torchrl_safe_marl.modules import CRITIC_KINDS, EXPLORATION_KINDS
 
-ALGOS = ("maddpg", "iddpg")
+OFF_POLICY_ALGOS = ("maddpg", "iddpg")
+ON_POLICY_ALGOS = ("reinforce",)
+ALGOS = OFF_POLICY_ALGOS + ON_POLICY_ALGOS
 OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
+COLLECTORS = ("sync", "multi_sync")
 
 
 class ConfigError(ValueError):
@@ -44,14 +47,14 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"logger.backend={cfg.logger.backend!r} is unknown; known: {list(LOGGERS)}"
         )
-    if cfg.algo.others_actions not in OTHERS_ACTIONS:
+    if cfg.collector.kind not in COLLECTORS:
         raise ConfigError(
-            f"algo.others_actions={cfg.algo.others_actions!r} is unknown; known: {list(OTHERS_ACTIONS)}"
+            f"collector.kind={cfg.collector.kind!r} is unknown; known: {list(COLLECTORS)}"
         )
-    if cfg.algo.name == "iddpg" and cfg.critic.kind != "independent":
-        raise ConfigError(
-            f"algo=iddpg trains independent learners and needs critic=independent, got critic={cfg.critic.kind}"
-        )
+    if cfg.algo.name in ON_POLICY_ALGOS:
+        _validate_on_policy(cfg)
+    else:
+        _validate_off_policy(cfg)
     if cfg.critic.kind == "knn":
         n_agents = cfg.env.get("n_agents")
         if n_agents is not None and not 1 <= cfg.critic.k < n_agents:
@@ -73,12 +76,63 @@ def validate(cfg: DictConfig) -> None:
         "algo.lr_critic",
     ):
         _positive(cfg, key)
-    if cfg.collector.frames_per_batch % cfg.env.num_envs:
-        raise ConfigError(
-            f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
-            f"env.num_envs={cfg.env.num_envs}"
-        )
+    _validate_frames_per_batch(cfg)
     if not 0 < cfg.algo.gamma <= 1:
         raise ConfigError(f"algo.gamma={cfg.algo.gamma} must be in (0, 1]")
+
+
+def _validate_frames_per_batch(cfg: DictConfig) -> None:
+    """A batch is whole steps of every world of every worker (on-policy: whole episodes)."""
+    workers = cfg.collector.get("num_workers", 1)
+    if cfg.collector.kind == "multi_sync" and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"collector.num_workers must be a positive integer, got {workers!r}")
+    unit, what = cfg.env.num_envs, f"env.num_envs={cfg.env.num_envs}"
+    if cfg.algo.name in ON_POLICY_ALGOS:
+        unit *= cfg.env.max_steps
+        what += f" × env.max_steps={cfg.env.max_steps} (whole episodes)"
+    if cfg.collector.kind == "multi_sync":
+        unit *= workers
+        what += f" × collector.num_workers={workers}"
+    if cfg.collector.frames_per_batch % unit:
+        raise ConfigError(
+            f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
+            f"{what}"
+        )
+
+
+def _validate_off_policy(cfg: DictConfig) -> None:
+    """MADDPG and independent DDPG: replay, target networks, exploration noise."""
+    if cfg.algo.others_actions not in OTHERS_ACTIONS:
+        raise ConfigError(
+            f"algo.others_actions={cfg.algo.others_actions!r} is unknown; known: {list(OTHERS_ACTIONS)}"
+        )
+    if cfg.algo.name == "iddpg" and cfg.critic.kind != "independent":
+        raise ConfigError(
+            f"algo=iddpg trains independent learners and needs critic=independent, got critic={cfg.critic.kind}"
+        )
     if not 0 < cfg.algo.tau <= 1:
         raise ConfigError(f"algo.tau={cfg.algo.tau} must be in (0, 1]")
+
+
+def _validate_on_policy(cfg: DictConfig) -> None:
+    """REINFORCE: own-observation baseline, the policy's own sampling, no warm-up."""
+    name = cfg.algo.name
+    if cfg.critic.kind != "independent":
+        raise ConfigError(
+            f"algo={name} learns a state-value baseline on each agent's own observation and "
+            f"needs critic=independent, got critic={cfg.critic.kind}"
+        )
+    if cfg.exploration.kind != "none":
+        raise ConfigError(
+            f"algo={name} explores by sampling its stochastic policy and needs exploration=none, "
+            f"got exploration={cfg.exploration.kind}"
+        )
+    if cfg.safety.enabled:
+        raise ConfigError(f"algo={name} does not support the safety layer: use safety=off")
+    if cfg.collector.init_random_frames:
+        raise ConfigError(
+            f"algo={name} learns on-policy from its own actions only and needs "
+            f"collector.init_random_frames=0, got {cfg.collector.init_random_frames}"
+        )
+    if not 0 <= cfg.algo.lmbda <= 1:
+        raise ConfigError(f"algo.lmbda={cfg.algo.lmbda} must be in [0, 1]")

@@ -1,0 +1,153 @@
+"""algo=reinforce: the on-policy REINFORCE baseline through the training app."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, open_dict
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_safe_marl.report import read_scalars
+from torchrl_safe_marl.train import train
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.config import ConfigError
+from torchrl_safe_marl.training.metrics import evaluate
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+TINY = [
+    "algo=reinforce",
+    "env.num_envs=4",
+    "collector.frames_per_batch=100",  # one 25-step episode of each of the 4 worlds
+    "collector.total_frames=300",
+    "eval.interval_frames=200",
+    "eval.episodes=4",
+    "checkpoint.interval_frames=200",
+    "progress_bar=false",
+]
+LEARNING_FRAMES = 200_000
+MARGIN = 12.0  # eval reward gain over the random policy that counts as learning
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _hydra():
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        yield
+
+
+def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
+    cfg = compose("config", overrides=overrides)
+    with open_dict(cfg):
+        cfg.run_dir = str(run_dir or "unused")
+    return cfg
+
+
+def test_reinforce_composes_with_its_baseline_and_no_noise() -> None:
+    cfg = _compose(["algo=reinforce"])
+    assert (cfg.algo.name, cfg.critic.kind, cfg.exploration.kind) == (
+        "reinforce",
+        "independent",
+        "none",
+    )
+    assert cfg.collector.init_random_frames == 0
+    assert cfg.collector.frames_per_batch % (cfg.env.num_envs * cfg.env.max_steps) == 0
+
+
+def test_tiny_run_logs_the_off_policy_names_and_checkpoints(tmp_path: Path) -> None:
+    stats = train(_compose(TINY, tmp_path))
+    assert torch.isfinite(torch.tensor(stats["episode_reward"]))
+    scalars = read_scalars(tmp_path)
+    for name in ("episode_reward", "distance", "collisions", "loss_actor", "loss_value"):
+        assert f"train/{name}" in scalars
+    assert {"train/frames_per_s", "train/sigma", "train/updates"} <= set(scalars)
+    steps, rewards = scalars["eval/episode_reward"]
+    assert list(steps) == [200, 300] and rewards[-1] == pytest.approx(stats["episode_reward"])
+    assert sorted(p.name for p in (tmp_path / "checkpoints").glob("checkpoint_*.pt")) == [
+        "checkpoint_000000200.pt",
+        "checkpoint_000000300.pt",
+    ]
+    state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert state["counters"] == {"frames": 300, "updates": 3}  # one step per batch
+
+
+def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> None:
+    first = tmp_path / "first"
+    train(_compose(TINY, first))
+    before = load_checkpoint(first / "checkpoints" / "last.pt")
+    second = tmp_path / "second"
+    resume = f"resume={first / 'checkpoints' / 'last.pt'}"
+    train(_compose([*TINY, "collector.total_frames=400", resume], second))
+    after = load_checkpoint(second / "checkpoints" / "last.pt")
+    assert after["counters"] == {"frames": 400, "updates": 4}
+    assert (first / "checkpoints" / "checkpoint_000000300.pt").is_file()
+    # one more Adam step on the restored state, not a fresh start
+    for name in ("actor", "critic"):
+        steps = {float(s["step"]) for s in after["optimizers"][name]["state"].values()}
+        assert steps == {4.0}
+    moved = max(
+        (after["loss"][key] - value).abs().max().item()
+        for key, value in before["loss"].items()
+        if value.is_floating_point()
+    )
+    assert 0 < moved < 0.1
+
+
+def test_evaluation_is_deterministic_and_collection_samples() -> None:
+    cfg = _compose(TINY)
+    env = builders.build_env(cfg, seed=0)
+    actor = builders.build_stochastic_actor(cfg, env)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        first = actor(td.clone())["agents", "action"]
+        second = actor(td.clone())["agents", "action"]
+    assert torch.equal(first, second)
+    with set_exploration_type(ExplorationType.RANDOM):
+        sampled = actor(td.clone())["agents", "action"]
+    assert not torch.allclose(first, sampled)
+    assert sampled.abs().max() <= 1.0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["critic=centralized"], "critic=independent"),
+        (["critic=knn"], "critic=independent"),
+        (["exploration=gaussian"], "exploration=none"),
+        (["safety=layer"], "safety=off"),
+        (["collector.init_random_frames=100"], "collector.init_random_frames=0"),
+        (["collector.frames_per_batch=40"], "collector.frames_per_batch=40"),
+        (["algo.lmbda=1.5"], "algo.lmbda"),
+    ],
+)
+def test_options_without_meaning_for_reinforce_fail_naming_the_key(
+    overrides: list[str], message: str, tmp_path: Path
+) -> None:
+    with pytest.raises(ConfigError, match=message):
+        train(_compose([*TINY, *overrides], tmp_path))
+
+
+@pytest.mark.slow
+def test_reinforce_beats_the_random_policy_on_navigation(tmp_path: Path) -> None:
+    overrides = [
+        "algo=reinforce",
+        f"collector.total_frames={LEARNING_FRAMES}",
+        f"eval.interval_frames={LEARNING_FRAMES}",
+        "eval.episodes=200",
+        f"checkpoint.interval_frames={LEARNING_FRAMES}",
+        "logger=none",
+        "progress_bar=false",
+    ]
+    cfg = _compose(overrides, tmp_path)
+    trained = train(cfg)["episode_reward"]
+
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    action_spec = eval_env.full_action_spec
+
+    def random_policy(td):
+        return td.update(action_spec.rand())
+
+    baseline = evaluate(eval_env, random_policy, "agents", cfg.env.max_steps)["episode_reward"]
+    assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"

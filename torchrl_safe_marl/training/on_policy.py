@@ -1,0 +1,129 @@
+"""The on-policy training loop of ``algo=reinforce``.
+
+Every round the collector gathers ``collector.frames_per_batch`` frames with the
+stochastic policy, whole episodes of every world, and the REINFORCE loss takes one
+gradient step on them (advantages from TorchRL's GAE estimator; the batch is then
+discarded); the workers' policy weights are updated after each step. The logs,
+evaluation and checkpoints are those of the off-policy loop.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.objectives import ReinforceLoss
+
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_safe_marl.training.loggers import build_logger, log_scalars
+from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of
+from torchrl_safe_marl.training.progress import advance, print_summary, progress_bar
+
+
+def policy_gradient_step(
+    loss: ReinforceLoss,
+    optimizers: dict[str, torch.optim.Optimizer],
+    batch: TensorDictBase,
+    max_grad_norm: float | None,
+) -> dict[str, float]:
+    """Minimise ``loss_actor + loss_value`` on one on-policy batch.
+
+    The advantages are computed with the baseline's parameters detached, so the
+    policy loss reaches only the actor and the value loss only the baseline; each
+    is clipped to ``max_grad_norm`` separately.
+    """
+    losses = loss(batch)
+    for optimizer in optimizers.values():
+        optimizer.zero_grad(set_to_none=True)
+    (losses["loss_actor"] + losses["loss_value"]).backward()
+    grad_norms = {}
+    for name, optimizer in optimizers.items():
+        if max_grad_norm is not None:
+            params = [p for group in optimizer.param_groups for p in group["params"]]
+            grad_norms[f"grad_norm_{name}"] = torch.nn.utils.clip_grad_norm_(
+                params, max_grad_norm
+            ).item()
+        optimizer.step()
+    return {
+        "loss_actor": losses["loss_actor"].item(),
+        "loss_value": losses["loss_value"].item(),
+        **grad_norms,
+    }
+
+
+def train_on_policy(cfg: DictConfig) -> dict[str, float]:
+    """Run one REINFORCE job (``cfg`` validated and seeded); the final eval metrics."""
+    run_dir = Path(cfg.run_dir)
+    env = builders.build_env(cfg, seed=cfg.seed)
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    group = builders.agents_of(env).group
+    actor = builders.build_stochastic_actor(cfg, env)
+    loss = builders.build_reinforce_loss(cfg, env, actor, builders.build_state_value(cfg, env))
+    optimizers = builders.build_reinforce_optimizers(cfg, loss)
+    counters = {"frames": 0, "updates": 0}
+    if cfg.resume:
+        state = load_checkpoint(cfg.resume)
+        loss.load_state_dict(state["loss"])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])
+        counters.update(state["counters"])
+    logger = build_logger(cfg, run_dir)
+    collector = builders.build_collector(cfg, env, actor, counters["frames"])
+
+    def checkpoint() -> Path:
+        return save_checkpoint(
+            run_dir / "checkpoints",
+            counters["frames"],
+            {
+                "loss": loss.state_dict(),
+                "policy": actor.state_dict(),
+                "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+                "counters": dict(counters),
+                "config": OmegaConf.to_yaml(cfg, resolve=True),
+            },
+        )
+
+    max_steps = cfg.env.max_steps
+    next_eval = counters["frames"] + cfg.eval.interval_frames
+    next_checkpoint = counters["frames"] + cfg.checkpoint.interval_frames
+    progress = progress_bar(cfg, counters["frames"])
+    stats = {}
+    frames_at_start = counters["frames"]
+    start = time.perf_counter()
+    for batch in collector:
+        frames = batch.numel()
+        counters["frames"] += frames
+        train_stats = policy_gradient_step(loss, optimizers, batch, cfg.algo.max_grad_norm)
+        counters["updates"] += 1
+        collector.update_policy_weights_()
+        episodes = mean_of(completed_episodes(batch, group))
+        log_scalars(logger, "train", {**episodes, **train_stats}, counters["frames"])
+        log_scalars(
+            logger,
+            "train",
+            {
+                "sigma": batch.get((group, "scale")).mean().item(),
+                "frames_per_s": (counters["frames"] - frames_at_start)
+                / (time.perf_counter() - start),
+                "updates": counters["updates"],
+            },
+            counters["frames"],
+        )
+        if counters["frames"] >= next_eval:
+            stats = evaluate(eval_env, actor, group, max_steps)
+            log_scalars(logger, "eval", stats, counters["frames"])
+            next_eval += cfg.eval.interval_frames
+        if counters["frames"] >= next_checkpoint:
+            checkpoint()
+            next_checkpoint += cfg.checkpoint.interval_frames
+        advance(progress, frames, episodes, stats)
+    progress.close()
+    collector.shutdown()
+    stats = evaluate(eval_env, actor, group, max_steps)
+    log_scalars(logger, "eval", stats, counters["frames"])
+    print_summary(cfg, stats, checkpoint())
+    return stats
