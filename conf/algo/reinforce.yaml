@@ -21,7 +21,7 @@ algo:
   max_grad_norm: 1.0         # gradient clipping of each network
   share_params: true         # one policy for all agents (homogeneous teams)
   num_cells: [64, 64]        # policy hidden layers
-  init_scale: 0.5            # initial σ of the policy (a learned parameter per action dim)
+  init_scale: 0.5            # initial σ of the truncated-normal policy (learned, state-independent)
 
 collector:
   frames_per_batch: 2500     # 2 episodes of each of the 50 worlds per gradient step

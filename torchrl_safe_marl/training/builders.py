@@ -353,14 +353,19 @@ def build_stochastic_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
     r"""The REINFORCE policy :math:`\pi_\theta(a_i \mid o_i)`, each agent on its own observation.
 
     A :class:`~torchrl.modules.MultiAgentMLP` (``cfg.algo.num_cells``,
-    ``cfg.algo.share_params``) maps :math:`o_i` to :math:`(\mu_i, \sigma_i)`, and
+    ``cfg.algo.share_params``) gives the location :math:`\mu_\theta(o_i)`; the scale
+    :math:`\sigma` is a learned state-independent parameter per action dimension
+    (starting at ``cfg.algo.init_scale``), and the action is drawn from a normal
+    truncated to the action box [-1, 1] (TorchRL's
+    :class:`~torchrl.modules.TruncatedNormal`):
 
     .. math::
-        a_i = \mathrm{low} + (\mathrm{high} - \mathrm{low}) \frac{\tanh(z_i) + 1}{2},
-        \qquad z_i \sim \mathcal{N}(\mu_i, \sigma_i^2)
+        \pi_\theta(a_i \mid o_i) \propto
+        \mathcal{N}\big(a_i;\, \tanh \mu_\theta(o_i),\, \sigma^2\big),
+        \qquad a_i \in [-1, 1]^A.
 
-    (TorchRL's :class:`~torchrl.modules.TanhNormal`); the deterministic action of
-    evaluation is the distribution's mode.
+    Its log-probabilities stay bounded at the edges of the box, where a tanh-squashed
+    normal's diverge. The deterministic action of evaluation is the distribution's mean.
     """
     agents = agents_of(env)
     group = agents.group
