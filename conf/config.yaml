@@ -21,7 +21,7 @@ buffer:
   batch_size: 1024           # transitions per gradient step (MADDPG: 1024)
 
 train:
-  updates_per_batch: 10      # gradient steps per collected batch: the update-to-data ratio
+  updates_per_batch: 20      # gradient steps per collected batch: the update-to-data ratio
                              # is updates_per_batch · batch_size / frames_per_batch
 
 eval:
