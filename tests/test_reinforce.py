@@ -95,6 +95,19 @@ def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> No
     assert 0 < moved < 0.1
 
 
+def test_evaluate_app_reads_a_reinforce_checkpoint(tmp_path: Path) -> None:
+    from torchrl_safe_marl import evaluate as evaluate_app
+
+    train(_compose(TINY, tmp_path))
+    results = evaluate_app.main(
+        [f"checkpoint={tmp_path}", "episodes=4", "plots=1", f"out={tmp_path / 'eval'}"]
+    )
+    assert set(results) >= {"checkpoint", "random"}
+    assert torch.isfinite(torch.tensor(results["checkpoint"]["episode_reward"]))
+    assert results["checkpoint"]["episode_reward"] != results["random"]["episode_reward"]
+    assert (tmp_path / "eval" / "trajectory_0.png").is_file()
+
+
 def test_evaluation_is_deterministic_and_collection_samples() -> None:
     cfg = _compose(TINY)
     env = builders.build_env(cfg, seed=0)

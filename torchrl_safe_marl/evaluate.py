@@ -99,10 +99,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     torch.manual_seed(options.seed)
     env = builders.build_env(cfg, seed=options.seed, num_envs=options.episodes)
     group = builders.agents_of(env).group
-    actor = builders.build_actor(cfg, env)
     safety = builders.build_safety(cfg, env)
-    policy = builders.build_policy(actor, builders.build_exploration(cfg, env, actor), safety)
-    policy.load_state_dict(state["policy"])
+    if cfg.algo.name == "reinforce":  # the stochastic policy; its mean is the evaluated action
+        actor = builders.build_stochastic_actor(cfg, env)
+        actor.load_state_dict(state["policy"])
+    else:
+        actor = builders.build_actor(cfg, env)
+        exploration = builders.build_exploration(cfg, env, actor)
+        builders.build_policy(actor, exploration, safety).load_state_dict(state["policy"])
     max_steps = cfg.env.max_steps
 
     policies = {
