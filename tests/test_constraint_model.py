@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
@@ -16,6 +19,9 @@ from torchrl_safe_marl.safety import (
     SafetyTransform,
 )
 from torchrl_safe_marl.safety.pretrain import collect_transitions, fit_constraint_model
+from torchrl_safe_marl.training import builders
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 @pytest.fixture(autouse=True)
@@ -197,6 +203,11 @@ def test_fit_constraint_model_predicts_the_navigation_constraints(navigation_dat
         assert 0.2 < learned <= exact + 0.02
     assert report.train_loss[-1] < report.train_loss[0]
     assert "r2_next" in report.summary()
+    # g itself against the env's jacobian, overall and where the constraint can bind
+    assert len(report.jacobian_r2) == len(report.jacobian_r2_near) == 2
+    assert min(report.jacobian_r2) > 0.3
+    assert all(near <= 1.0 for near in report.jacobian_r2_near)
+    assert "jacobian_r2_near" in report.summary()
 
 
 def test_fit_constraint_model_collects_its_own_data_from_an_env():
@@ -231,3 +242,25 @@ def test_fitted_model_in_a_safety_transform_reduces_collisions(navigation_data):
     )
     assert plain > 0
     assert safe < 0.6 * plain
+
+
+@pytest.mark.parametrize("scenario", ["navigation", "obstacles"])
+def test_app_fits_the_pair_model_with_the_partners_action(scenario):
+    """``safety=learned`` fits c′ ≈ c + gᵀ(a − a_partner): g is then the own-action
+    sensitivity, what the analytic model gives the per-agent layer."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "safety=learned",
+                f"env={scenario}",
+                "env.num_envs=8",
+                "safety.pretrain.episodes=16",
+                "safety.pretrain.epochs=2",
+            ],
+        )
+    env = builders.build_env(cfg, seed=0)
+    model, report = builders.build_constraint_model(cfg, env, fit=True)
+    assert report.coupled
+    assert model.config.hidden == cfg.safety.pretrain.hidden
+    assert len(report.jacobian_r2) == env.observation_spec["agents", "constraint"].shape[-1]

@@ -9,9 +9,12 @@ rho: 100.0               # slack penalty
 thresholds: 0.0          # C_k: the env's constraints are safe iff c_k ≤ 0
 margin: 0.02             # tighten C_k by this much against the linearization error
 pretrain:                # safety.model=learned only: Dalal step 1, random actions then a fit
-  episodes: 1000         # random-action episodes (Dalal et al.: 1000)
-  hidden: 10             # hidden units of each constraint's network (Dalal et al.: 10)
-  epochs: 30
-  batch_size: 256        # (Dalal et al.: 256)
-  lr: 0.001
+                         # of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
+  episodes: 8000         # random-action episodes (Dalal et al.: 1000; the transitions near a
+                         # collision, those the layer acts on, are few and noisy)
+  hidden: 64             # hidden units of each constraint's network (Dalal et al.: 10, too few
+                         # to read the k-th nearest partner's direction off the observation)
+  epochs: 10
+  batch_size: 1024       # (Dalal et al.: 256)
+  lr: 0.003
   load: null             # path of a saved model (constraint_model.pt of an earlier run) to skip the fit

@@ -41,6 +41,12 @@ class FitReport:
         analytic_r2_change: ``heldout_r2_change`` of the env's own jacobian
             (``(group, "constraint_jacobian")``) when it writes one: what a perfect
             first-order model reaches, the rest being curvature and contacts.
+        jacobian_r2: when the env writes its jacobian ``J_k``, how closely
+            ``g(o; w_k)`` matches it, ``1 − Σ‖g_k − J_k‖² / Σ‖J_k − mean J_k‖²`` over
+            the held-out transitions.
+        jacobian_r2_near: ``jacobian_r2`` over the held-out transitions whose
+            constraint can bind within the step, ``c_k + ‖J_k‖₁ > 0`` (with actions in
+            ``[-1, 1]``): the ones the safety layer acts on.
         train_loss: mean training loss of each epoch.
         num_train: training transitions (agent-steps).
         num_heldout: held-out transitions.
@@ -52,6 +58,8 @@ class FitReport:
     heldout_r2_change: list[float]
     baseline_mse: list[float]
     analytic_r2_change: list[float] | None = None
+    jacobian_r2: list[float] | None = None
+    jacobian_r2_near: list[float] | None = None
     train_loss: list[float] = field(default_factory=list)
     num_train: int = 0
     num_heldout: int = 0
@@ -59,20 +67,25 @@ class FitReport:
 
     def summary(self) -> str:
         """A small table, one row per constraint."""
-        analytic = self.analytic_r2_change or [float("nan")] * len(self.heldout_mse)
-        lines = ["constraint  heldout_mse  baseline_mse  r2_next  r2_change  analytic_r2_change"]
+        missing = [float("nan")] * len(self.heldout_mse)
+        lines = [
+            "constraint  heldout_mse  baseline_mse  r2_next  r2_change  analytic_r2_change"
+            "  jacobian_r2  jacobian_r2_near"
+        ]
         rows = zip(
             self.heldout_mse,
             self.baseline_mse,
             self.heldout_r2,
             self.heldout_r2_change,
-            analytic,
+            self.analytic_r2_change or missing,
+            self.jacobian_r2 or missing,
+            self.jacobian_r2_near or missing,
             strict=True,
         )
-        for k, (mse, base, r2, r2_change, r2_analytic) in enumerate(rows):
+        for k, (mse, base, r2, r2_change, r2_analytic, jac, jac_near) in enumerate(rows):
             lines.append(
                 f"{k:>10d}  {mse:11.3e}  {base:12.3e}  {r2:7.3f}  {r2_change:9.3f}  "
-                f"{r2_analytic:18.3f}"
+                f"{r2_analytic:18.3f}  {jac:11.3f}  {jac_near:16.3f}"
             )
         return "\n".join(lines)
 
@@ -208,6 +221,14 @@ def _masked_variance(value: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return _masked_mean((value - mean).square(), weight).clamp_min(1e-12)
 
 
+def _jacobian_r2(learned: torch.Tensor, exact: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``1 − Σ‖g_k − J_k‖² / Σ‖J_k − mean J_k‖²`` per constraint over weighted samples, ``[K]``."""
+    mean = (exact * weight.unsqueeze(-1)).sum(0) / weight.sum(0).clamp_min(1.0).unsqueeze(-1)
+    error = _masked_mean((learned - exact).square().sum(-1), weight)
+    spread = _masked_mean((exact - mean).square().sum(-1), weight).clamp_min(1e-12)
+    return 1.0 - error / spread
+
+
 def fit_constraint_model(
     env: EnvBase | None,
     num_episodes: int = 200,
@@ -318,20 +339,28 @@ def fit_constraint_model(
         r2_next = 1.0 - mse / _masked_variance(next_constraint, weight)
         change = next_constraint - constraint
         r2_change = 1.0 - mse / _masked_variance(change, weight)
-        analytic = None
+        analytic = jacobian_r2 = jacobian_r2_near = None
         if "jacobian" in heldout:
+            jacobian = heldout["jacobian"].float()
             relative = heldout["action"].float().unsqueeze(-2)
             if coupled:
                 relative = relative - heldout["partner_action"].float()
-            prediction = constraint + (heldout["jacobian"].float() * relative).sum(-1)
+            prediction = constraint + (jacobian * relative).sum(-1)
             analytic_mse = _masked_mean((next_constraint - prediction).square(), weight)
             analytic = (1.0 - analytic_mse / _masked_variance(change, weight)).tolist()
+            learned = model.jacobian(heldout["observation"])
+            near = weight * (constraint + jacobian.abs().sum(-1) > 0).to(weight.dtype)
+            jacobian_r2, jacobian_r2_near = (
+                _jacobian_r2(learned, jacobian, w).tolist() for w in (weight, near)
+            )
     report = FitReport(
         heldout_mse=mse.tolist(),
         heldout_r2=r2_next.tolist(),
         heldout_r2_change=r2_change.tolist(),
         baseline_mse=_masked_mean(change.square(), weight).tolist(),
         analytic_r2_change=analytic,
+        jacobian_r2=jacobian_r2,
+        jacobian_r2_near=jacobian_r2_near,
         train_loss=history,
         num_train=train.shape[0],
         num_heldout=num_heldout,
