@@ -186,7 +186,6 @@ def build_constraint_model(
         lr=pretrain.lr,
         seed=cfg.seed,
         group=agents.group,
-        coupled=False,
     )
 
 
