@@ -12,47 +12,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
-from torchrl.objectives import ReinforceLoss
 
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of
 from torchrl_safe_marl.training.progress import advance, print_summary, progress_bar
-
-
-def policy_gradient_step(
-    loss: ReinforceLoss,
-    optimizers: dict[str, torch.optim.Optimizer],
-    batch: TensorDictBase,
-    max_grad_norm: float | None,
-) -> dict[str, float]:
-    """Minimise ``loss_actor + loss_value`` on one on-policy batch.
-
-    The advantages are computed with the baseline's parameters detached, so the
-    policy loss reaches only the actor and the value loss only the baseline; each
-    is clipped to ``max_grad_norm`` separately.
-    """
-    losses = loss(batch)
-    for optimizer in optimizers.values():
-        optimizer.zero_grad(set_to_none=True)
-    (losses["loss_actor"] + losses["loss_value"]).backward()
-    grad_norms = {}
-    for name, optimizer in optimizers.items():
-        if max_grad_norm is not None:
-            params = [p for group in optimizer.param_groups for p in group["params"]]
-            grad_norms[f"grad_norm_{name}"] = torch.nn.utils.clip_grad_norm_(
-                params, max_grad_norm
-            ).item()
-        optimizer.step()
-    return {
-        "loss_actor": losses["loss_actor"].item(),
-        "loss_value": losses["loss_value"].item(),
-        **grad_norms,
-    }
+from torchrl_safe_marl.training.update import gradient_step
 
 
 def train_on_policy(cfg: DictConfig) -> dict[str, float]:
@@ -97,7 +64,8 @@ def train_on_policy(cfg: DictConfig) -> dict[str, float]:
     for batch in collector:
         frames = batch.numel()
         counters["frames"] += frames
-        train_stats = policy_gradient_step(loss, optimizers, batch, cfg.algo.max_grad_norm)
+        # the advantages are computed with the baseline detached: each loss reaches its own network
+        train_stats = gradient_step(loss, optimizers, None, batch, cfg.algo.max_grad_norm)
         counters["updates"] += 1
         collector.update_policy_weights_()
         episodes = mean_of(completed_episodes(batch, group))

@@ -10,14 +10,15 @@ from torchrl.objectives import LossModule, SoftUpdate
 def gradient_step(
     loss: LossModule,
     optimizers: dict[str, torch.optim.Optimizer],
-    target_updater: SoftUpdate,
+    target_updater: SoftUpdate | None,
     batch: TensorDictBase,
     max_grad_norm: float | None,
 ) -> dict[str, float]:
-    """Minimise ``loss_actor + loss_value`` on ``batch``, then soft-update the targets.
+    """Minimise ``loss_actor + loss_value`` on ``batch``, then soft-update the targets (if any).
 
-    The actor loss reads the critic through detached parameters, so each loss only
-    reaches its own networks; both are clipped to ``max_grad_norm`` separately.
+    Each loss must reach only its own networks (MADDPG's actor loss reads the critic
+    through detached parameters, REINFORCE's advantages use a detached baseline);
+    the networks of each optimiser are clipped to ``max_grad_norm`` separately.
     """
     losses = loss(batch)
     for optimizer in optimizers.values():
@@ -31,7 +32,8 @@ def gradient_step(
                 params, max_grad_norm
             ).item()
         optimizer.step()
-    target_updater.step()
+    if target_updater is not None:
+        target_updater.step()
     return {
         "loss_actor": losses["loss_actor"].item(),
         "loss_value": losses["loss_value"].item(),
