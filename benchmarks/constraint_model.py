@@ -45,6 +45,7 @@ def collisions_per_episode(
     if layer is not None:
         env = TransformedEnv(env, SafetyTransform(layer))
     torch.manual_seed(seed)
+    env.set_seed(seed)
     with torch.no_grad():
         rollout = env.rollout(cfg.env.max_steps, break_when_any_done=False)
     return rollout["next", group, "info", "collisions"].sum().item() / worlds

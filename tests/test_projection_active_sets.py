@@ -174,3 +174,14 @@ def test_solve_box_qp_enumeration_handles_never_binding_rows():
     torch.testing.assert_close(x, torch.tensor([[1.0, 0.5]], dtype=torch.float64))
     torch.testing.assert_close(lam, torch.tensor([[0.0, 0.5]], dtype=torch.float64))
     assert iterations == 0 and residual.item() <= TOL
+
+
+def test_a_violation_below_the_tolerance_is_still_projected_exactly():
+    # c + gᵀã = 4e-6 > 0: below tol, but with ‖g‖ ≈ 0.1 the exact a* is 4e-5 away
+    action = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+    grad = torch.tensor([[[0.08, 0.05]]], dtype=torch.float64)
+    constraint = -(grad * action.unsqueeze(-2)).sum(-1) + 4e-6
+    out = qp_projection(action, constraint, grad)
+    linear = constraint + (grad * out.action.unsqueeze(-2)).sum(-1)
+    torch.testing.assert_close(linear, torch.zeros(1, 1, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert out.iterations == 0

@@ -596,7 +596,7 @@ def solve_box_qp(
         )
         lam_out = problem.offset.new_zeros(num_problems, n_rows)
         residual_out = problem.residual(lam_out, upper)
-        active = torch.nonzero(residual_out > tol).squeeze(-1)
+        active = torch.nonzero(residual_out > 0).squeeze(-1)  # any constraint violated
         n_candidates = _num_active_sets(n_rows, reference.shape[-1], False)
         if active.numel() * n_candidates > _ENUMERATION_BUDGET:
             # one active constraint: Dalal's closed form is then the solution
