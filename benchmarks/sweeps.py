@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from torchrl_safe_marl.report import Run
 
@@ -28,8 +29,16 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def is_complete(sweep_dir: Path, n_seeds: int) -> bool:
-    """Whether every seed's run of the sweep finished (wrote its last checkpoint)."""
-    return len(list(sweep_dir.glob("*/checkpoints/last.pt"))) == n_seeds
+    """Whether every seed's run of the sweep finished: saved its checkpoint at its last frame.
+
+    (``last.pt`` is not enough: it is written at every periodic checkpoint too.)
+    """
+    finished = 0
+    for config in sweep_dir.glob("*/.hydra/config.yaml"):
+        total = OmegaConf.load(config).collector.total_frames
+        saved = (config.parents[1] / "checkpoints").glob("checkpoint_*.pt")
+        finished += any(int(path.stem.split("_")[1]) >= total for path in saved)
+    return finished == n_seeds
 
 
 def run_sweep(label: str, sweep_dir: Path, overrides: Sequence[str], seeds: str, jobs: int) -> None:

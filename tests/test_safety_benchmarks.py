@@ -115,3 +115,18 @@ def test_checks_compare_safe_maddpg_with_maddpg() -> None:
     worse = safety.Result("navigation", safety.SAFE, [_run([0.5], [50], 0.2)])
     assert [ok for ok, _ in safety.checks(worse, baseline)] == [False, False, True]
     assert "–" in safety.table([baseline]) and "1.00 ± 0.00" in safety.table([baseline])
+
+
+def test_a_sweep_is_complete_only_once_every_run_saved_its_last_frame(tmp_path) -> None:
+    from sweeps import is_complete
+
+    for seed, frames in ((0, 1000), (1, 500)):
+        run = tmp_path / str(seed)
+        (run / ".hydra").mkdir(parents=True)
+        (run / ".hydra" / "config.yaml").write_text("collector:\n  total_frames: 1000\n")
+        (run / "checkpoints").mkdir()
+        (run / "checkpoints" / f"checkpoint_{frames:09d}.pt").write_bytes(b"")
+        (run / "checkpoints" / "last.pt").write_bytes(b"")  # written at every checkpoint
+    assert not is_complete(tmp_path, 2)
+    (tmp_path / "1" / "checkpoints" / "checkpoint_000001000.pt").write_bytes(b"")
+    assert is_complete(tmp_path, 2)
