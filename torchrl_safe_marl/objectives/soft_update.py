@@ -16,7 +16,7 @@ class FusedSoftUpdate(SoftUpdate):
     initialisation and state dict), but each network's parameters are lerped with one
     :func:`torch._foreach_lerp_` call instead of through ``TensorDict.data``, which
     rebuilds a tensordict of every network at every step: for the small networks of
-    particle tasks that took about a third of a gradient step at batch 256.
+    particle tasks that took about a sixth of a gradient step at batch 256 (cProfile).
 
     Examples:
         >>> from torchrl_safe_marl.modules import make_actor, make_critic
