@@ -7,6 +7,7 @@ beside the random policy and the scripted reference controller measured on the
 same evaluation worlds, and saves the learning curves (mean with a ±1 std band).
 
     python benchmarks/learning.py [--seeds 0,1,2] [--jobs 1] [--extra "collector.total_frames=…"]
+        [--reuse | --no-train]
 
 Target (default MADDPG): at least −28.7 (85 % of the way from the random policy,
 about −75.5, to the scripted controller, about −20.4), mean over 3 seeds.
@@ -74,11 +75,18 @@ def main() -> None:
         action="store_true",
         help="do not rerun settings whose sweep directory is complete",
     )
+    parser.add_argument(
+        "--no-train",
+        action="store_true",
+        help="only read the sweeps under --out as they are, finished or not",
+    )
     args = parser.parse_args()
     extra = args.extra.split()
     n_seeds = len(args.seeds.split(","))
     for index, (label, overrides) in enumerate(SETTINGS.items()):
         sweep_dir = args.out / f"setting_{index}"
+        if args.no_train:
+            continue
         if args.reuse and is_complete(sweep_dir, n_seeds):
             print(f"[{label}] reusing {sweep_dir}")
             continue
@@ -86,21 +94,26 @@ def main() -> None:
 
     rows, curves = [], {}
     for index, label in enumerate(SETTINGS):
-        runs = find_runs(args.out / f"setting_{index}")
+        runs = [
+            run
+            for run in find_runs(args.out / f"setting_{index}")
+            if "eval/episode_reward" in run.scalars
+        ]
         finals = [final(run, "eval/episode_reward") for run in runs]
         minutes = [training_minutes(run) for run in runs]
-        rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes)))
+        frames = min((int(run.scalars["eval/episode_reward"][0][-1]) for run in runs), default=0)
+        rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes), frames))
         for run in runs:
             run.setting = label
         curves[label] = runs
     print(summary_table([run for runs in curves.values() for run in runs]))
     print()
-    print("| setting | seeds | final eval episode reward | minutes per run |")
-    print("|---|---|---|---|")
-    for label, n_seeds, mean, std, minutes in rows:
-        print(f"| {label} | {n_seeds} | {mean:.1f} ± {std:.1f} | {minutes:.1f} |")
+    print("| setting | seeds | frames | last eval episode reward | minutes per run |")
+    print("|---|---|---|---|---|")
+    for label, n_runs, mean, std, minutes, frames in rows:
+        print(f"| {label} | {n_runs} | {frames:,} | {mean:.1f} ± {std:.1f} | {minutes:.1f} |")
     for label, value in baselines(extra).items():
-        print(f"| {label} | – | {value:.1f} | – |")
+        print(f"| {label} | – | – | {value:.1f} | – |")
     path = save_curves(
         [run for runs in curves.values() for run in runs],
         "eval/episode_reward",
