@@ -179,7 +179,9 @@ def table(results: list[Result]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
-    parser.add_argument("--frames", type=int, default=1_000_000, help="env frames per run (the default run's)")
+    parser.add_argument(
+        "--frames", type=int, default=1_000_000, help="env frames per run (the default run's)"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
     parser.add_argument(
         "--reuse",
