@@ -21,7 +21,7 @@ evaluation reward at most 10 % below MADDPG's (a higher reward passes too). A pl
 the cumulative collisions during training (mean with a ±1 std band over seeds) is
 saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
 
-    python benchmarks/safety.py [--frames 1000000] [--seeds 0,1,2] [--jobs 1]
+    python benchmarks/safety.py [--frames 700000] [--seeds 0,1,2] [--jobs 1]
         [--out benchmarks/results/safety] [--reuse DIR] [--extra "..."]
 
 ``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): those whose
@@ -180,7 +180,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
     parser.add_argument(
-        "--frames", type=int, default=1_000_000, help="env frames per run (the default run's)"
+        "--frames", type=int, default=700_000, help="env frames per run (the default run's)"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
     parser.add_argument(
