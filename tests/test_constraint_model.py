@@ -24,13 +24,7 @@ from torchrl_safe_marl.training import builders
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small tensors run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def test_learned_model_writes_one_gradient_per_agent_and_constraint():

@@ -17,13 +17,7 @@ N_OBS, N_ACT = 6, 2
 VALUE = ("agents", "state_action_value")
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small networks run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _batch(n_agents: int, batch: int = 5, seed: int = 0) -> TensorDict:

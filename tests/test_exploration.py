@@ -23,13 +23,7 @@ ACTION = ("agents", "action")
 NOISY_KINDS = ["gaussian", "ou", "param_noise"]
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small networks run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture

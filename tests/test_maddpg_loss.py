@@ -16,16 +16,10 @@ VALUE = ("agents", "state_action_value")
 ACTION = ("agents", "action")
 ACTOR_WEIGHT = ("module", "0", "module", "layers", "0", "weight")  # [N, hidden, O]
 
-pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
-
-
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small networks run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:No target network updater"),
+    pytest.mark.usefixtures("single_thread"),
+]
 
 
 def _batch(batch: int = BATCH, *, root_done: bool = True, seed: int = 0) -> TensorDict:

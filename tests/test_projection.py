@@ -22,13 +22,7 @@ TOL = 1e-5
 PROPERTY = settings(max_examples=40, deadline=None)
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small tensors run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 # ----------------------------------------------------------------------------- problems

@@ -19,12 +19,7 @@ TOL = 1e-5
 PROPERTY = settings(max_examples=40, deadline=None)
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def interior_point(*args, **kwargs):

@@ -26,13 +26,7 @@ TINY_ROUNDS = [
 ]
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small tensors run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _change(problems: safety_cost.Problems, action: torch.Tensor) -> torch.Tensor:

@@ -27,13 +27,7 @@ from torchrl_safe_marl.safety import (
 SOFT_TOL = 1e-4
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small tensors run an order of magnitude faster on one intra-op thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def navigation(num_envs: int = 8, n_agents: int = 3, seed: int = 0) -> ParticleEnv:
