@@ -23,7 +23,7 @@ from torchrl_safe_marl.training.config import ON_POLICY_ALGOS, validate
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
 from torchrl_safe_marl.training.on_policy import train_on_policy
-from torchrl_safe_marl.training.progress import advance, print_summary, progress_bar
+from torchrl_safe_marl.training.progress import PeriodicEvaluation, advance, progress_bar
 from torchrl_safe_marl.training.update import gradient_step
 
 
@@ -91,10 +91,14 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
         )
 
     max_steps = cfg.env.max_steps
-    next_eval = counters["frames"] + cfg.eval.interval_frames
-    next_checkpoint = counters["frames"] + cfg.checkpoint.interval_frames
+    schedule = PeriodicEvaluation(
+        cfg,
+        counters["frames"],
+        lambda: evaluate(eval_env, eval_policy, group, max_steps),
+        checkpoint,
+        logger,
+    )
     progress = progress_bar(cfg, counters["frames"])
-    stats = {}
     start = time.perf_counter()
     for batch in collector:
         frames = batch.numel()
@@ -127,20 +131,10 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
             },
             counters["frames"],
         )
-        if counters["frames"] >= next_eval:
-            stats = evaluate(eval_env, eval_policy, group, max_steps)
-            log_scalars(logger, "eval", stats, counters["frames"])
-            next_eval += cfg.eval.interval_frames
-        if counters["frames"] >= next_checkpoint:
-            checkpoint()
-            next_checkpoint += cfg.checkpoint.interval_frames
-        advance(progress, frames, episodes, stats)
+        advance(progress, frames, episodes, schedule.after_round(counters["frames"]))
     progress.close()
     collector.shutdown()
-    stats = evaluate(eval_env, eval_policy, group, max_steps)
-    log_scalars(logger, "eval", stats, counters["frames"])
-    print_summary(cfg, stats, checkpoint())
-    return stats
+    return schedule.finish(counters["frames"])
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
