@@ -5,7 +5,9 @@ Trains, for seeds 0, 1, 2 and each env, MADDPG (``safety=off``) and Safe-MADDPG
 constraint model g(o; w_k) fitted on random-action episodes first, the exact QP
 over all constraints and the action box, soft constraints with ρ = 100), each
 setting as a Hydra multirun of ``python -m torchrl_safe_marl.train`` (joblib
-launcher) with the default run's other settings and ``--frames`` env frames. It
+launcher) with the default run's other settings and ``--frames`` env frames. Agents
+start apart on navigation too (``env.spawn_apart=true``; mpe2 may start them
+overlapping, a collision no action can prevent), so that every episode starts safe. It
 then reads the TensorBoard logs back and prints, per env and setting (mean ± std
 over seeds):
 
@@ -53,7 +55,7 @@ from torchrl_safe_marl.report import Run, find_runs  # noqa: E402
 from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
 
 ENVS = {
-    "navigation": ["env=navigation", "env.n_agents=3"],
+    "navigation": ["env=navigation", "env.n_agents=3", "env.spawn_apart=true"],
     "obstacles": ["env=obstacles", "env.n_agents=3"],
 }
 MADDPG, SAFE = "MADDPG", "Safe-MADDPG"

@@ -195,6 +195,17 @@ def test_episodes_start_without_overlaps(name: str) -> None:
     assert (scenario.info(world)["collisions"] == 0).all()
 
 
+def test_navigation_starts_overlapping_like_mpe2_unless_spawn_apart() -> None:
+    mpe2_scenario = make_scenario("navigation", n_agents=3)
+    mpe2_like = mpe2_scenario.make_world(400)
+    mpe2_scenario.reset_world(mpe2_like, np.arange(400), np.random.default_rng(0))
+    scenario = make_scenario("navigation", n_agents=3, spawn_apart=True)
+    apart = scenario.make_world(400)
+    scenario.reset_world(apart, np.arange(400), np.random.default_rng(0))
+    assert (mpe2_scenario.info(mpe2_like)["collisions"] > 0).any()
+    assert (scenario.info(apart)["collisions"] == 0).all()
+
+
 NEIGHBOUR_PARAMETERS = [("navigation", "n_agent_neighbors")] + [
     (name, parameter)
     for name in NAMES

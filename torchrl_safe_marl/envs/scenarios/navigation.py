@@ -12,6 +12,10 @@ Reward (mpe2 ``SimpleEnv._execute_world_step`` with ``local_ratio``)::
     r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖) + local_ratio · (−#{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
 
 Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other agents.
+Positions are drawn as in mpe2, each uniform in ``[-1, 1]``, so an episode may start
+with agents overlapping; ``spawn_apart=True`` redraws agents closer than
+``2 · agent_size`` (:func:`.placement.place_apart`), so that every episode starts in
+the safe set, as a safety study needs.
 Info: ``collisions`` (other agents overlapped), ``distance`` (Σ over landmarks of the
 nearest agent's distance, the same for every agent), ``success`` (every landmark
 within 0.1 of an agent, mpe2's capture radius).
@@ -32,6 +36,7 @@ from torchrl_safe_marl.envs.scenarios.constraints import (
     neighbour_count,
     overlap_counts,
 )
+from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
 CAPTURE_RADIUS = 0.1  # mpe2 simple_spread Scenario.CAPTURE_RADIUS
@@ -52,6 +57,7 @@ class Navigation(Scenario):
         include_comm: keep mpe2's zero communication slots in the observation so
             that it matches mpe2's layout exactly.
         terminate_on_success: end the episode when every landmark is covered.
+        spawn_apart: start the agents at least ``2 · agent_size`` apart (mpe2 does not).
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -74,6 +80,7 @@ class Navigation(Scenario):
         constraint_margin: float = 0.0,
         include_comm: bool = True,
         terminate_on_success: bool = False,
+        spawn_apart: bool = False,
     ) -> None:
         super().__init__(n_agents)
         if not 0.0 <= local_ratio <= 1.0:
@@ -87,6 +94,7 @@ class Navigation(Scenario):
         self.constraint_margin = float(constraint_margin)
         self.include_comm = include_comm
         self.terminate_on_success = terminate_on_success
+        self.spawn_apart = spawn_apart
         self._others = other_agents(self.n_agents)  # [N, N-1], mpe2's observation order
 
     @property
@@ -99,7 +107,12 @@ class Navigation(Scenario):
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
         shape = (len(env_ids), world.n_entities, world.dim_p)
-        world.pos[env_ids] = rng.uniform(-1.0, 1.0, shape)
+        pos = rng.uniform(-1.0, 1.0, shape)
+        if self.spawn_apart:
+            pos[:, : self.n_agents] = place_apart(
+                rng, len(env_ids), self.n_agents, -1.0, 1.0, world.dim_p, 2 * self.agent_size
+            )
+        world.pos[env_ids] = pos
         world.vel[env_ids] = 0.0
 
     def landmark_distances(self, world: World) -> np.ndarray:
