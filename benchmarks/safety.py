@@ -24,7 +24,8 @@ the cumulative collisions during training (mean with a ±1 std band over seeds) 
 saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
 
     python benchmarks/safety.py [--frames 700000] [--seeds 0,1,2] [--jobs 1]
-        [--out benchmarks/results/safety] [--reuse DIR] [--extra "..."]
+        [--out benchmarks/results/safety] [--reuse DIR] [--envs navigation,obstacles]
+        [--extra "..."]
 
 ``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): those whose
 runs all finished are read back without training, the others are trained there.
@@ -192,11 +193,20 @@ def main() -> None:
         metavar="DIR",
         help="read the finished sweeps under DIR instead of training them again",
     )
+    parser.add_argument(
+        "--envs",
+        default=",".join(ENVS),
+        help=f"comma-separated envs to run, of {', '.join(ENVS)} (e.g. one per process)",
+    )
     args = parser.parse_args()
+    envs = args.envs.split(",")
+    unknown = [env for env in envs if env not in ENVS]
+    if unknown:
+        parser.error(f"--envs: unknown env(s) {unknown}; choose from {list(ENVS)}")
     runs_dir = args.reuse or args.out
     n_seeds = len(args.seeds.split(","))
     budget = [f"collector.total_frames={args.frames}"]
-    for env, env_overrides in ENVS.items():
+    for env in envs:
         for setting, overrides in SETTINGS.items():
             label = f"{env}, {setting}"
             sweep_dir = runs_dir / sweep_name(env, setting)
@@ -206,21 +216,21 @@ def main() -> None:
             run_sweep(
                 label,
                 sweep_dir,
-                [*env_overrides, *overrides, *budget, *args.extra.split()],
+                [*ENVS[env], *overrides, *budget, *args.extra.split()],
                 args.seeds,
                 args.jobs,
             )
 
     results = [
         Result(env, setting, find_runs(runs_dir / sweep_name(env, setting)))
-        for env in ENVS
+        for env in envs
         for setting in SETTINGS
     ]
     print()
     print(table(results))
     print()
     by_key = {(r.env, r.setting): r for r in results}
-    for env in ENVS:
+    for env in envs:
         curves = {
             setting: [training_collisions(run) for run in by_key[env, setting].runs]
             for setting in SETTINGS
@@ -232,7 +242,7 @@ def main() -> None:
         )
         print(f"cumulative collisions plot: {path}")
     print()
-    for env in ENVS:
+    for env in envs:
         for met, line in checks(by_key[env, SAFE], by_key[env, MADDPG]):
             print(f"{'PASS' if met else 'MISS'}  {line}")
 
