@@ -270,10 +270,17 @@ class MADDPGLoss(LossModule):
         """
         self.actor_network_params.to_module(self.actor_network)
         self.value_network_params.to_module(self.value_network)
+        # Read from ``_modules``: the ``target_*_params`` attribute warns that no target
+        # updater is associated yet, which is only ever true while the loss is built.
+        # Without a delayed copy the target is the online network, detached.
+        target_params = {}
+        for name in ("actor_network", "value_network"):
+            target = self._modules.get(f"target_{name}_params")
+            target_params[name] = getattr(self, f"{name}_params").data if target is None else target
         bound = {
             "_detached_value_network": (self.value_network, self.value_network_params.detach()),
-            "_target_actor_network": (self.actor_network, self.target_actor_network_params),
-            "_target_value_network": (self.value_network, self.target_value_network_params),
+            "_target_actor_network": (self.actor_network, target_params["actor_network"]),
+            "_target_value_network": (self.value_network, target_params["value_network"]),
         }
         for name, (network, params) in bound.items():
             copy = self.__dict__.get(name)
