@@ -106,6 +106,8 @@ def test_evaluate_app_reads_a_reinforce_checkpoint(tmp_path: Path) -> None:
     assert torch.isfinite(torch.tensor(results["checkpoint"]["episode_reward"]))
     assert results["checkpoint"]["episode_reward"] != results["random"]["episode_reward"]
     assert (tmp_path / "eval" / "trajectory_0.png").is_file()
+    with pytest.raises(SystemExit, match="reinforce checkpoint has no target actor"):
+        evaluate_app.main([f"checkpoint={tmp_path}", "actor=target", "plots=0"])
 
 
 def test_evaluation_is_deterministic_and_collection_samples() -> None:

@@ -146,6 +146,29 @@ def test_evaluate_prints_metrics_and_saves_trajectory_plots(tmp_path: Path, caps
     assert "| checkpoint |" in capsys.readouterr().out
 
 
+def test_evaluate_target_actor_loads_the_polyak_averaged_parameters(tmp_path: Path) -> None:
+    train(_compose(TINY, tmp_path))
+    options = ["episodes=3", "plots=0", f"out={tmp_path / 'eval'}"]
+    online = evaluate.main([f"checkpoint={tmp_path}", *options])["checkpoint"]
+    target = evaluate.main([f"checkpoint={tmp_path}", "actor=target", *options])["checkpoint"]
+    assert online["episode_reward"] != target["episode_reward"]  # τ = 0.01: μ' lags μ
+
+    state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    loss = state["loss"]
+    for key in [k for k in loss if k.startswith("actor_network_params.")]:
+        loss["target_" + key] = loss[key].clone()  # a target actor equal to the online one
+    torch.save(state, tmp_path / "target_is_online.pt")
+    same = evaluate.main(
+        [f"checkpoint={tmp_path / 'target_is_online.pt'}", "actor=target", *options]
+    )
+    assert same["checkpoint"] == online
+
+
+def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="actor='best'"):
+        evaluate.main([f"checkpoint={tmp_path}", "actor=best"])
+
+
 def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
     for seed in (0, 1):
         run_dir = tmp_path / f"{seed}_seed={seed}"

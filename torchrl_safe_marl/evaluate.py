@@ -6,7 +6,10 @@ reference controller), and saves trajectory plots (PNG) and optionally a GIF.
 
 Options (``key=value``): ``checkpoint`` (a checkpoint file or run directory),
 ``episodes`` (100), ``plots`` (trajectory plots to save, 4), ``gif`` (false),
-``out`` (output directory, default ``<run_dir>/evaluation``), ``seed`` (12345).
+``out`` (output directory, default ``<run_dir>/evaluation``), ``seed`` (12345),
+``actor`` (``online``, the trained actor, or ``target``, MADDPG's Polyak-averaged
+target actor μ', θ' ← (1 − τ)θ' + τθ: an average over the last ~1/τ updates, whose
+evaluation varies less from one checkpoint to the next).
 """
 
 from __future__ import annotations
@@ -34,7 +37,10 @@ DEFAULTS = {
     "gif": False,
     "out": None,
     "seed": 12345,
+    "actor": "online",
 }
+ACTORS = ("online", "target")
+TARGET_ACTOR_PREFIX = "target_actor_network_params."
 
 
 def parse_options(argv: list[str]) -> DictConfig:
@@ -46,7 +52,22 @@ def parse_options(argv: list[str]) -> DictConfig:
     options = OmegaConf.merge(DEFAULTS, options)
     if options.checkpoint is None:
         raise SystemExit("give the checkpoint to evaluate: checkpoint=PATH")
+    if options.actor not in ACTORS:
+        raise SystemExit(f"actor={options.actor!r}: choose one of {list(ACTORS)}")
     return options
+
+
+def target_actor_state(state: dict, algo: str) -> dict[str, torch.Tensor]:
+    """The target actor's parameters in a checkpoint, keyed as the actor's state dict."""
+    loss_state = state.get("loss", {})
+    params = {
+        key.removeprefix(TARGET_ACTOR_PREFIX): value
+        for key, value in loss_state.items()
+        if key.startswith(TARGET_ACTOR_PREFIX)
+    }
+    if not params:
+        raise SystemExit(f"actor=target: the {algo} checkpoint has no target actor")
+    return params
 
 
 def random_policy(env: EnvBase):
@@ -107,6 +128,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         actor = builders.build_actor(cfg, env)
         exploration = builders.build_exploration(cfg, env, actor)
         builders.build_policy(actor, exploration, safety).load_state_dict(state["policy"])
+    if options.actor == "target":
+        actor.load_state_dict(target_actor_state(state, cfg.algo.name))
     max_steps = cfg.env.max_steps
 
     policies = {
@@ -137,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     ]
     print(
         f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
-        f"({state['counters']['frames']} frames)\n"
+        f"({state['counters']['frames']} frames, {options.actor} actor)\n"
     )
     print("| policy | " + " | ".join(metrics) + " |")
     print("|---" * (len(metrics) + 1) + "|")
