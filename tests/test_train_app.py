@@ -11,6 +11,7 @@ from omegaconf import DictConfig, open_dict
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.train import train
+from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 
@@ -61,6 +62,12 @@ def test_every_config_group_option_composes(group: str, option: str) -> None:
         overrides.append("critic=independent")
     cfg = _compose(overrides)
     assert cfg[group]
+
+
+@pytest.mark.parametrize("option", _group_options("env"))
+def test_every_env_config_builds_its_env(option: str) -> None:
+    env = builders.build_env(_compose([f"env={option}"]), seed=0, num_envs=2)
+    assert env.batch_size == (2,)
 
 
 @pytest.mark.parametrize(

@@ -22,8 +22,9 @@ Constraints: the ``n_agent_neighbors`` nearest other agents, then the
 Info: ``collisions`` (agents and obstacles overlapped), ``obstacle_collisions``,
 ``distance`` (``−T_s``, the same for every agent), ``success`` (every landmark within
 0.1 of an agent). Agents and landmarks are drawn in ``[−1, 1]^D`` as in navigation,
-obstacles in ``[−0.9, 0.9]^D`` (mpe2 ``simple_tag``); agents apart from each other and
-obstacles apart from both (:func:`.placement.place_apart`).
+obstacles in ``[−0.9, 0.9]^D`` (mpe2 ``simple_tag``); agents apart from each other
+(unless ``spawn_apart=False``) and obstacles apart from both
+(:func:`.placement.place_apart`).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class Obstacles(Navigation):
             default ``min(2, M)``.
         **navigation_kwargs: the parameters of :class:`.Navigation` (``n_landmarks``,
             ``local_ratio``, ``agent_size``, ``n_agent_neighbors``,
-            ``constraint_margin``, ``include_comm``, ``terminate_on_success``).
+            ``constraint_margin``, ``include_comm``, ``terminate_on_success``,
+            ``spawn_apart``, here ``True`` by default).
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -82,6 +84,7 @@ class Obstacles(Navigation):
         constraint_margin: float = 0.0,
         include_comm: bool = True,
         terminate_on_success: bool = False,
+        spawn_apart: bool = True,
     ) -> None:
         super().__init__(
             n_agents,
@@ -92,6 +95,7 @@ class Obstacles(Navigation):
             constraint_margin=constraint_margin,
             include_comm=include_comm,
             terminate_on_success=terminate_on_success,
+            spawn_apart=spawn_apart,
         )
         if int(n_obstacles) < 0:
             raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
@@ -120,7 +124,12 @@ class Obstacles(Navigation):
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
         num_reset, dim_p = len(env_ids), world.dim_p
-        agents = place_apart(rng, num_reset, self.n_agents, -1.0, 1.0, dim_p, 2 * self.agent_size)
+        if self.spawn_apart:
+            agents = place_apart(
+                rng, num_reset, self.n_agents, -1.0, 1.0, dim_p, 2 * self.agent_size
+            )
+        else:
+            agents = rng.uniform(-1.0, 1.0, (num_reset, self.n_agents, dim_p))
         landmarks = rng.uniform(-1.0, 1.0, (num_reset, self.n_landmarks, dim_p))
         obstacles = place_apart(
             rng,
