@@ -4,14 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
+from app_config import compose_config
 
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.metrics import evaluate
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
 FRAMES = 100_000
 MARGIN = 15.0  # eval reward gain over the random policy that counts as learning
 
@@ -27,10 +25,7 @@ def test_short_maddpg_run_beats_the_random_policy_on_navigation(tmp_path: Path) 
         "logger=none",
         "progress_bar=false",
     ]
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
-    with open_dict(cfg):
-        cfg.run_dir = str(tmp_path)
+    cfg = compose_config(overrides, tmp_path)
     trained = train(cfg)["episode_reward"]
 
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig, open_dict
+from app_config import compose_config
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.report import read_scalars
@@ -17,7 +16,6 @@ from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.metrics import evaluate
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = [
     "algo=reinforce",
     "env.num_envs=4",
@@ -32,21 +30,8 @@ LEARNING_FRAMES = 200_000
 MARGIN = 12.0  # eval reward gain over the random policy that counts as learning
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _hydra():
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        yield
-
-
-def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
-    cfg = compose("config", overrides=overrides)
-    with open_dict(cfg):
-        cfg.run_dir = str(run_dir or "unused")
-    return cfg
-
-
 def test_reinforce_composes_with_its_baseline_and_no_noise() -> None:
-    cfg = _compose(["algo=reinforce"])
+    cfg = compose_config(["algo=reinforce"])
     assert (cfg.algo.name, cfg.critic.kind, cfg.exploration.kind) == (
         "reinforce",
         "independent",
@@ -57,7 +42,7 @@ def test_reinforce_composes_with_its_baseline_and_no_noise() -> None:
 
 
 def test_tiny_run_logs_the_off_policy_names_and_checkpoints(tmp_path: Path) -> None:
-    stats = train(_compose(TINY, tmp_path))
+    stats = train(compose_config(TINY, tmp_path))
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
     scalars = read_scalars(tmp_path)
     for name in ("episode_reward", "distance", "collisions", "loss_actor", "loss_value"):
@@ -75,11 +60,11 @@ def test_tiny_run_logs_the_off_policy_names_and_checkpoints(tmp_path: Path) -> N
 
 def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> None:
     first = tmp_path / "first"
-    train(_compose(TINY, first))
+    train(compose_config(TINY, first))
     before = load_checkpoint(first / "checkpoints" / "last.pt")
     second = tmp_path / "second"
     resume = f"resume={first / 'checkpoints' / 'last.pt'}"
-    train(_compose([*TINY, "collector.total_frames=400", resume], second))
+    train(compose_config([*TINY, "collector.total_frames=400", resume], second))
     after = load_checkpoint(second / "checkpoints" / "last.pt")
     assert after["counters"] == {"frames": 400, "updates": 4}
     assert (first / "checkpoints" / "checkpoint_000000300.pt").is_file()
@@ -98,7 +83,7 @@ def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> No
 def test_evaluate_app_reads_a_reinforce_checkpoint(tmp_path: Path) -> None:
     from torchrl_safe_marl import evaluate as evaluate_app
 
-    train(_compose(TINY, tmp_path))
+    train(compose_config(TINY, tmp_path))
     results = evaluate_app.main(
         [f"checkpoint={tmp_path}", "episodes=4", "plots=1", f"out={tmp_path / 'eval'}"]
     )
@@ -111,7 +96,7 @@ def test_evaluate_app_reads_a_reinforce_checkpoint(tmp_path: Path) -> None:
 
 
 def test_evaluation_is_deterministic_and_collection_samples() -> None:
-    cfg = _compose(TINY)
+    cfg = compose_config(TINY)
     env = builders.build_env(cfg, seed=0)
     actor = builders.build_stochastic_actor(cfg, env)
     td = env.reset()
@@ -141,7 +126,7 @@ def test_options_without_meaning_for_reinforce_fail_naming_the_key(
     overrides: list[str], message: str, tmp_path: Path
 ) -> None:
     with pytest.raises(ConfigError, match=message):
-        train(_compose([*TINY, *overrides], tmp_path))
+        train(compose_config([*TINY, *overrides], tmp_path))
 
 
 @pytest.mark.slow
@@ -155,7 +140,7 @@ def test_reinforce_beats_the_random_policy_on_navigation(tmp_path: Path) -> None
         "logger=none",
         "progress_bar=false",
     ]
-    cfg = _compose(overrides, tmp_path)
+    cfg = compose_config(overrides, tmp_path)
     trained = train(cfg)["episode_reward"]
 
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig, open_dict
+from app_config import CONF, compose_config
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.train import train
@@ -15,7 +14,6 @@ from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = [
     "collector.total_frames=400",
     "collector.frames_per_batch=100",
@@ -29,19 +27,6 @@ TINY = [
     "checkpoint.interval_frames=200",
     "progress_bar=false",
 ]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _hydra():
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        yield
-
-
-def _compose(overrides: list[str], run_dir: Path | None = None) -> DictConfig:
-    cfg = compose("config", overrides=overrides)
-    with open_dict(cfg):
-        cfg.run_dir = str(run_dir or "unused")
-    return cfg
 
 
 def _group_options(group: str) -> list[str]:
@@ -60,13 +45,13 @@ def test_every_config_group_option_composes(group: str, option: str) -> None:
     overrides = [f"{group}={option}"]
     if option == "iddpg":
         overrides.append("critic=independent")
-    cfg = _compose(overrides)
+    cfg = compose_config(overrides)
     assert cfg[group]
 
 
 @pytest.mark.parametrize("option", _group_options("env"))
 def test_every_env_config_builds_its_env(option: str) -> None:
-    env = builders.build_env(_compose([f"env={option}"]), seed=0, num_envs=2)
+    env = builders.build_env(compose_config([f"env={option}"]), seed=0, num_envs=2)
     assert env.batch_size == (2,)
 
 
@@ -88,16 +73,16 @@ def test_bad_config_fails_early_naming_the_key(
     overrides: list[str], message: str, tmp_path: Path
 ) -> None:
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        train(_compose([*TINY, *overrides], tmp_path))
+        train(compose_config([*TINY, *overrides], tmp_path))
 
 
 def test_unknown_scenario_parameter_fails_naming_it(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="n_agent_radius"):
-        train(_compose([*TINY, "+env.n_agent_radius=3"], tmp_path))
+        train(compose_config([*TINY, "+env.n_agent_radius=3"], tmp_path))
 
 
 def test_tiny_run_writes_logs_and_checkpoints(tmp_path: Path) -> None:
-    stats = train(_compose(TINY, tmp_path))
+    stats = train(compose_config(TINY, tmp_path))
     assert set(stats) >= {"episode_reward", "collisions", "distance"}
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
     checkpoints = sorted((tmp_path / "checkpoints").glob("checkpoint_*.pt"))
@@ -112,10 +97,10 @@ def test_tiny_run_writes_logs_and_checkpoints(tmp_path: Path) -> None:
 
 def test_resume_continues_counters_and_keeps_earlier_checkpoints(tmp_path: Path) -> None:
     first = tmp_path / "first"
-    train(_compose(TINY, first))
+    train(compose_config(TINY, first))
     second = tmp_path / "second"
     overrides = [*TINY, "collector.total_frames=600", f"resume={first / 'checkpoints' / 'last.pt'}"]
-    train(_compose(overrides, second))
+    train(compose_config(overrides, second))
     state = load_checkpoint(second / "checkpoints" / "last.pt")
     assert state["counters"]["frames"] == 600
     assert state["counters"]["updates"] == 6 + 4
@@ -124,7 +109,7 @@ def test_resume_continues_counters_and_keeps_earlier_checkpoints(tmp_path: Path)
 
 def test_resume_from_a_missing_checkpoint_names_the_path(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="nowhere.pt"):
-        train(_compose([*TINY, f"resume={tmp_path / 'nowhere.pt'}"], tmp_path))
+        train(compose_config([*TINY, f"resume={tmp_path / 'nowhere.pt'}"], tmp_path))
 
 
 @pytest.mark.parametrize(
@@ -136,12 +121,12 @@ def test_resume_from_a_missing_checkpoint_names_the_path(tmp_path: Path) -> None
     ],
 )
 def test_other_components_train_end_to_end(overrides: list[str], tmp_path: Path) -> None:
-    stats = train(_compose([*TINY, *overrides], tmp_path))
+    stats = train(compose_config([*TINY, *overrides], tmp_path))
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
 
 
 def test_evaluate_prints_metrics_and_saves_trajectory_plots(tmp_path: Path, capsys) -> None:
-    train(_compose(TINY, tmp_path))
+    train(compose_config(TINY, tmp_path))
     results = evaluate.main(
         [f"checkpoint={tmp_path}", "episodes=3", "plots=2", f"out={tmp_path / 'eval'}"]
     )
@@ -154,7 +139,7 @@ def test_evaluate_prints_metrics_and_saves_trajectory_plots(tmp_path: Path, caps
 
 
 def test_evaluate_target_actor_loads_the_polyak_averaged_parameters(tmp_path: Path) -> None:
-    train(_compose(TINY, tmp_path))
+    train(compose_config(TINY, tmp_path))
     options = ["episodes=3", "plots=0", f"out={tmp_path / 'eval'}"]
     online = evaluate.main([f"checkpoint={tmp_path}", *options])["checkpoint"]
     target = evaluate.main([f"checkpoint={tmp_path}", "actor=target", *options])["checkpoint"]
@@ -179,7 +164,7 @@ def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:
 def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
     for seed in (0, 1):
         run_dir = tmp_path / f"{seed}_seed={seed}"
-        train(_compose([*TINY, f"seed={seed}"], run_dir))
+        train(compose_config([*TINY, f"seed={seed}"], run_dir))
         (run_dir / ".hydra").mkdir()
         (run_dir / ".hydra" / "overrides.yaml").write_text(f"- seed={seed}\n- critic=centralized\n")
     table = report.main([str(tmp_path)])
@@ -188,7 +173,7 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
 
 
 def test_safety_layer_run_stores_executed_actions_and_logs_interventions(tmp_path: Path) -> None:
-    cfg = _compose([*TINY, "safety=layer", "logger=csv"], tmp_path)
+    cfg = compose_config([*TINY, "safety=layer", "logger=csv"], tmp_path)
     stats = train(cfg)
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
     scalars = tmp_path / "csv" / "scalars" / "train"
@@ -198,7 +183,7 @@ def test_safety_layer_run_stores_executed_actions_and_logs_interventions(tmp_pat
 def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
     from torchrl_safe_marl.training import builders
 
-    cfg = _compose(["safety=layer", "env.num_envs=8", "safety.margin=0.5"])
+    cfg = compose_config(["safety=layer", "env.num_envs=8", "safety.margin=0.5"])
     env = builders.build_env(cfg, seed=0)
     actor = builders.build_actor(cfg, env)
     policy = builders.build_policy(
@@ -221,7 +206,11 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
 
 def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path: Path) -> None:
     pretrain = ["safety.pretrain.episodes=40", "safety.pretrain.epochs=2"]
-    train(_compose([*TINY, "safety=layer", "safety.model=learned", "env=uav", *pretrain], tmp_path))
+    train(
+        compose_config(
+            [*TINY, "safety=layer", "safety.model=learned", "env=uav", *pretrain], tmp_path
+        )
+    )
     assert (tmp_path / "constraint_model.pt").is_file()
     results = evaluate.main([f"checkpoint={tmp_path}", "episodes=3", "plots=0"])
     assert torch.isfinite(torch.tensor(results["checkpoint"]["episode_reward"]))
@@ -229,4 +218,4 @@ def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path:
 
 def test_analytic_safety_on_a_scenario_without_jacobian_names_the_scenario(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="'uav'"):
-        train(_compose([*TINY, "safety=layer", "env=uav"], tmp_path))
+        train(compose_config([*TINY, "safety=layer", "env=uav"], tmp_path))

@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
+from app_config import compose_config
 
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.metrics import completed_episodes, mean_of
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def test_mean_of_counts_the_episodes_and_is_empty_without_any() -> None:
@@ -23,10 +18,7 @@ def test_mean_of_counts_the_episodes_and_is_empty_without_any() -> None:
 
 def test_mean_collisions_times_episodes_is_the_batch_total() -> None:
     """Two full episodes per world: the batch's per-step collisions all belong to them."""
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=["env=obstacles", "env.num_envs=6"])
-    with open_dict(cfg):
-        cfg.run_dir = "unused"
+    cfg = compose_config(["env=obstacles", "env.num_envs=6"])
     env = builders.build_env(cfg, seed=0)
     torch.manual_seed(0)
     batch = env.rollout(

@@ -1,0 +1,20 @@
+"""The training app's config for tests, composed from ``conf/`` as Hydra composes it."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, open_dict
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_config(overrides: Sequence[str] = (), run_dir: Path | str | None = None) -> DictConfig:
+    """``conf/config.yaml`` with ``overrides``, and ``run_dir`` set as a Hydra run sets it."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=list(overrides))
+    with open_dict(cfg):
+        cfg.run_dir = str(run_dir or "unused")
+    return cfg
