@@ -204,6 +204,36 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
     assert torch.allclose(next_velocity[contact_free], expected[contact_free], atol=1e-4)
 
 
+@pytest.mark.parametrize(
+    ("critic_action", "stored"), [("executed", "action"), ("proposed", "action_raw")]
+)
+def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
+    critic_action: str, stored: str
+) -> None:
+    from torchrl_safe_marl.training import builders
+
+    overrides = ["safety=layer", "env.num_envs=8", "safety.margin=0.5"]
+    cfg = compose_config([*overrides, f"safety.critic_action={critic_action}"])
+    env = builders.build_env(cfg, seed=0)
+    actor = builders.build_actor(cfg, env)
+    policy = builders.build_policy(
+        actor, builders.build_exploration(cfg, env, actor), builders.build_safety(cfg, env)
+    )
+    rollout = env.rollout(10, policy)
+    assert rollout["agents", "safety", "intervened"].any()
+    keys = builders.replay_keys(env)
+    transitions = builders.replay_transitions(rollout, keys, "agents", critic_action)
+    assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
+    torch.testing.assert_close(
+        transitions["agents", "action"], rollout["agents", stored].reshape(-1, 3, 2)
+    )
+
+
+def test_unknown_critic_action_fails_early_naming_the_key(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="safety.critic_action='raw'"):
+        train(compose_config([*TINY, "safety=layer", "safety.critic_action=raw"], tmp_path))
+
+
 def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path: Path) -> None:
     pretrain = ["safety.pretrain.episodes=40", "safety.pretrain.epochs=2"]
     train(

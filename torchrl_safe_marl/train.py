@@ -76,6 +76,7 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     collector = builders.build_collector(cfg, env, policy, counters["frames"])
     checkpoint_dir = run_dir / "checkpoints"
     stored_keys = builders.replay_keys(env)
+    critic_action = cfg.safety.critic_action if cfg.safety.enabled else "executed"
 
     def checkpoint() -> Path:
         return save_checkpoint(
@@ -103,7 +104,7 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     for batch in collector:
         frames = batch.numel()
         counters["frames"] += frames
-        buffer.extend(batch.select(*stored_keys).reshape(-1))
+        buffer.extend(builders.replay_transitions(batch, stored_keys, group, critic_action))
         exploration.step(frames)
         train_stats = {}
         if (

@@ -1,6 +1,6 @@
 # Safe-MADDPG (seed 000): Dalal et al.'s safety layer after the exploration noise,
 #   a* = argmin ½‖a − ã‖²  s.t.  c_k(s) + g_k(o)ᵀa ≤ C_k − margin  (and the action box).
-# The executed, stored and critic-evaluated action is a*.
+# The executed action is a*; safety.critic_action says which one the critic learns Q of.
 enabled: true
 model: analytic          # analytic: the env's own sensitivity (constraint_jacobian) | learned: g(o; w) fitted first
 solver: qp               # closed_form (Dalal prop. 1) | qp (all K constraints + box) | joint (pairs coupled)
@@ -8,6 +8,7 @@ soft: true               # slack ε ≥ 0 with penalty rho·‖ε‖₁: always 
 rho: 100.0               # slack penalty
 thresholds: 0.0          # C_k: the env's constraints are safe iff c_k ≤ 0
 margin: 0.02             # tighten C_k by this much against the linearization error
+critic_action: executed  # the action stored and learned by the critic: executed (a*, as the seeds) | proposed (ã)
 pretrain:                # safety.model=learned only: Dalal step 1, random actions then a fit
                          # of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
   episodes: 8000         # random-action episodes (Dalal et al.: 1000; the transitions near a

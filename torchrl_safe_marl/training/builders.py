@@ -16,6 +16,7 @@ from functools import partial
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tensordict.nn import (
     AddStateIndependentNormalScale,
     TensorDictModule,
@@ -41,6 +42,7 @@ from torchrl_safe_marl.modules import (
 from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
 from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
 from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
+from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
@@ -320,6 +322,30 @@ def worker_seeds(seed: int, num_workers: int) -> list[int]:
     return [
         int(child.generate_state(1)[0]) for child in np.random.SeedSequence(seed).spawn(num_workers)
     ]
+
+
+def replay_transitions(
+    batch: TensorDictBase, stored_keys: list, group: str, critic_action: str = "executed"
+) -> TensorDictBase:
+    """The transitions of a collected ``batch`` that the replay buffer stores, flattened.
+
+    With the safety layer the env executes a* = proj(ã) of the policy's proposal ã,
+    and ``critic_action`` (``safety.critic_action``) says which of the two the critic
+    learns Q of. ``executed`` stores a*, as the seeds do. ``proposed`` stores ã under
+    ``(group, "action")``, so the layer is part of the environment the critic
+    learns: Q(o, ã) is the return of proposing ã, the same action the actor's loss
+    Q(o, μ(o)) and the target Q′(o′, μ′(o′)) evaluate. Stored a*, the critic only
+    ever sees safe actions, and nothing teaches it that a proposal driving into a
+    neighbour is bad while the layer catches it.
+    """
+    if critic_action not in CRITIC_ACTIONS:
+        raise ConfigError(
+            f"safety.critic_action={critic_action!r} is unknown; known: {list(CRITIC_ACTIONS)}"
+        )
+    transitions = batch.select(*stored_keys)
+    if critic_action == "proposed" and (group, "action_raw") in batch.keys(True):
+        transitions.set((group, "action"), batch.get((group, "action_raw")))
+    return transitions.reshape(-1)
 
 
 def replay_keys(env: EnvBase) -> list:

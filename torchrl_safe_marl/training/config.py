@@ -13,6 +13,7 @@ ALGOS = OFF_POLICY_ALGOS + ON_POLICY_ALGOS
 OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
 COLLECTORS = ("sync", "multi_sync")
+CRITIC_ACTIONS = ("executed", "proposed")
 
 
 class ConfigError(ValueError):
@@ -112,6 +113,10 @@ def _validate_off_policy(cfg: DictConfig) -> None:
         )
     if not 0 < cfg.algo.tau <= 1:
         raise ConfigError(f"algo.tau={cfg.algo.tau} must be in (0, 1]")
+    if cfg.safety.enabled and cfg.safety.critic_action not in CRITIC_ACTIONS:
+        raise ConfigError(
+            f"safety.critic_action={cfg.safety.critic_action!r} is unknown; known: {list(CRITIC_ACTIONS)}"
+        )
 
 
 def _validate_on_policy(cfg: DictConfig) -> None:
