@@ -180,16 +180,19 @@ def test_safety_layer_run_stores_executed_actions_and_logs_interventions(tmp_pat
     assert (scalars / "intervention_rate.csv").is_file() and (scalars / "correction.csv").is_file()
 
 
-def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
-    from torchrl_safe_marl.training import builders
-
+def _rollout_through_the_layer() -> tuple:
+    """Ten steps of 8 worlds with the noisy policy and a layer that intervenes often."""
     cfg = compose_config(["safety=layer", "env.num_envs=8", "safety.margin=0.5"])
     env = builders.build_env(cfg, seed=0)
     actor = builders.build_actor(cfg, env)
     policy = builders.build_policy(
         actor, builders.build_exploration(cfg, env, actor), builders.build_safety(cfg, env)
     )
-    rollout = env.rollout(10, policy)
+    return env, env.rollout(10, policy)
+
+
+def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
+    env, rollout = _rollout_through_the_layer()
     executed, raw = rollout["agents", "action"], rollout["agents", "action_raw"]
     moved = rollout["agents", "safety", "intervened"].squeeze(-1)
     assert moved.any()
@@ -210,22 +213,25 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
 def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
     critic_action: str, stored: str
 ) -> None:
-    from torchrl_safe_marl.training import builders
-
-    overrides = ["safety=layer", "env.num_envs=8", "safety.margin=0.5"]
-    cfg = compose_config([*overrides, f"safety.critic_action={critic_action}"])
-    env = builders.build_env(cfg, seed=0)
-    actor = builders.build_actor(cfg, env)
-    policy = builders.build_policy(
-        actor, builders.build_exploration(cfg, env, actor), builders.build_safety(cfg, env)
-    )
-    rollout = env.rollout(10, policy)
+    env, rollout = _rollout_through_the_layer()
     assert rollout["agents", "safety", "intervened"].any()
     keys = builders.replay_keys(env)
     transitions = builders.replay_transitions(rollout, keys, "agents", critic_action)
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(
         transitions["agents", "action"], rollout["agents", stored].reshape(-1, 3, 2)
+    )
+
+
+def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> None:
+    env, rollout = _rollout_through_the_layer()
+    keys = builders.replay_keys(env)
+    plain = builders.replay_transitions(rollout, keys, "agents")
+    charged = builders.replay_transitions(rollout, keys, "agents", correction_penalty=2.0)
+    correction = rollout["agents", "safety", "correction"].reshape(-1, 3, 1)
+    assert (correction > 0).any()
+    torch.testing.assert_close(
+        charged["next", "agents", "reward"], plain["next", "agents", "reward"] - 2.0 * correction
     )
 
 

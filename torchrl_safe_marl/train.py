@@ -76,7 +76,9 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     collector = builders.build_collector(cfg, env, policy, counters["frames"])
     checkpoint_dir = run_dir / "checkpoints"
     stored_keys = builders.replay_keys(env)
-    critic_action = cfg.safety.critic_action if cfg.safety.enabled else "executed"
+    safety_storage = (
+        (cfg.safety.critic_action, cfg.safety.correction_penalty) if cfg.safety.enabled else ()
+    )
 
     def checkpoint() -> Path:
         return save_checkpoint(
@@ -104,7 +106,7 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     for batch in collector:
         frames = batch.numel()
         counters["frames"] += frames
-        buffer.extend(builders.replay_transitions(batch, stored_keys, group, critic_action))
+        buffer.extend(builders.replay_transitions(batch, stored_keys, group, *safety_storage))
         exploration.step(frames)
         train_stats = {}
         if (

@@ -325,7 +325,11 @@ def worker_seeds(seed: int, num_workers: int) -> list[int]:
 
 
 def replay_transitions(
-    batch: TensorDictBase, stored_keys: list, group: str, critic_action: str = "executed"
+    batch: TensorDictBase,
+    stored_keys: list,
+    group: str,
+    critic_action: str = "executed",
+    correction_penalty: float = 0.0,
 ) -> TensorDictBase:
     """The transitions of a collected ``batch`` that the replay buffer stores, flattened.
 
@@ -337,6 +341,10 @@ def replay_transitions(
     Q(o, μ(o)) and the target Q′(o′, μ′(o′)) evaluate. Stored a*, the critic only
     ever sees safe actions, and nothing teaches it that a proposal driving into a
     neighbour is bad while the layer catches it.
+
+    ``correction_penalty`` β > 0 stores the reward r − β‖a* − ã‖ (the evaluation
+    reward stays the env's): a proposal the layer has to move costs, so the policy
+    learns to propose safe actions itself and leans less on a one-step linear model.
     """
     if critic_action not in CRITIC_ACTIONS:
         raise ConfigError(
@@ -345,6 +353,10 @@ def replay_transitions(
     transitions = batch.select(*stored_keys)
     if critic_action == "proposed" and (group, "action_raw") in batch.keys(True):
         transitions.set((group, "action"), batch.get((group, "action_raw")))
+    correction = batch.get((group, "safety", "correction"), None)
+    if correction_penalty and correction is not None:
+        reward = ("next", group, "reward")
+        transitions.set(reward, transitions.get(reward) - correction_penalty * correction)
     return transitions.reshape(-1)
 
 

@@ -117,6 +117,10 @@ def _validate_off_policy(cfg: DictConfig) -> None:
         raise ConfigError(
             f"safety.critic_action={cfg.safety.critic_action!r} is unknown; known: {list(CRITIC_ACTIONS)}"
         )
+    if cfg.safety.enabled and not cfg.safety.correction_penalty >= 0:
+        raise ConfigError(
+            f"safety.correction_penalty={cfg.safety.correction_penalty} must be at least 0"
+        )
 
 
 def _validate_on_policy(cfg: DictConfig) -> None:
