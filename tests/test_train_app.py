@@ -156,6 +156,24 @@ def test_evaluate_target_actor_loads_the_polyak_averaged_parameters(tmp_path: Pa
     assert same["checkpoint"] == online
 
 
+def test_evaluate_behind_an_added_layer_reads_the_learned_model_or_the_analytic_one(
+    tmp_path: Path,
+) -> None:
+    pretrain = ["safety.pretrain.episodes=40", "safety.pretrain.epochs=2"]
+    safe_run, plain_run = tmp_path / "safe", tmp_path / "plain"
+    safe_run.mkdir()
+    train(compose_config([*TINY, "safety=learned", *pretrain], safe_run))
+    train(compose_config(TINY, plain_run))
+    options = [f"checkpoint={plain_run}", "episodes=50", "plots=0", f"out={tmp_path / 'eval'}"]
+    alone = evaluate.main(options)["checkpoint"]
+    model = safe_run / "constraint_model.pt"
+    for layer in ("analytic", model):
+        behind = evaluate.main([*options, f"layer={layer}"])["checkpoint"]
+        assert behind["collisions"] < alone["collisions"], layer
+    with pytest.raises(SystemExit, match="layer='nowhere.pt'"):
+        evaluate.main([*options, "layer=nowhere.pt"])
+
+
 def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="actor='best'"):
         evaluate.main([f"checkpoint={tmp_path}", "actor=best"])

@@ -9,7 +9,10 @@ Options (``key=value``): ``checkpoint`` (a checkpoint file or run directory),
 ``out`` (output directory, default ``<run_dir>/evaluation``), ``seed`` (12345),
 ``actor`` (``online``, the trained actor, or ``target``, MADDPG's Polyak-averaged
 target actor μ', θ' ← (1 − τ)θ' + τθ: an average over the last ~1/τ updates, whose
-evaluation varies less from one checkpoint to the next).
+evaluation varies less from one checkpoint to the next), ``layer`` (evaluate behind the
+safety layer of ``conf/safety/layer.yaml``, whatever the run trained with: ``analytic``
+for the env's own constraint jacobian, or the path of a saved learned model, a run's
+``constraint_model.pt``; it answers "would the layer alone have made this policy safe?").
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes, mean_of
@@ -38,7 +42,9 @@ DEFAULTS = {
     "out": None,
     "seed": 12345,
     "actor": "online",
+    "layer": None,
 }
+SAFETY_LAYER_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "safety" / "layer.yaml"
 ACTORS = ("online", "target")
 TARGET_ACTOR_PREFIX = "target_actor_network_params."
 
@@ -55,6 +61,18 @@ def parse_options(argv: list[str]) -> DictConfig:
     if options.actor not in ACTORS:
         raise SystemExit(f"actor={options.actor!r}: choose one of {list(ACTORS)}")
     return options
+
+
+def added_layer(cfg: DictConfig, env: EnvBase, layer: str) -> SafetyLayer:
+    """The app's safety layer with ``layer``'s model: ``analytic`` or a saved learned model."""
+    safety = OmegaConf.load(SAFETY_LAYER_CONFIG)
+    if layer == "analytic":
+        safety.model = "analytic"
+    elif Path(layer).is_file():
+        safety.model, safety.pretrain.load = "learned", layer
+    else:
+        raise SystemExit(f"layer={layer!r}: give 'analytic' or the path of a constraint_model.pt")
+    return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
 
 
 def target_actor_state(state: dict, algo: str) -> dict[str, torch.Tensor]:
@@ -130,6 +148,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         builders.build_policy(actor, exploration, safety).load_state_dict(state["policy"])
     if options.actor == "target":
         actor.load_state_dict(target_actor_state(state, cfg.algo.name))
+    if options.layer is not None:
+        safety = added_layer(cfg, env, str(options.layer))
     max_steps = cfg.env.max_steps
 
     policies = {
@@ -160,7 +180,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     ]
     print(
         f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
-        f"({state['counters']['frames']} frames, {options.actor} actor)\n"
+        f"({state['counters']['frames']} frames, {options.actor} actor"
+        f"{'' if options.layer is None else ', behind the layer ' + str(options.layer)})\n"
     )
     print("| policy | " + " | ".join(metrics) + " |")
     print("|---" * (len(metrics) + 1) + "|")
