@@ -190,7 +190,7 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
     assert (tmp_path / "eval_episode_reward.png").is_file()
 
 
-def test_safety_layer_run_stores_executed_actions_and_logs_interventions(tmp_path: Path) -> None:
+def test_safety_layer_run_logs_interventions_and_corrections(tmp_path: Path) -> None:
     cfg = compose_config([*TINY, "safety=layer", "logger=csv"], tmp_path)
     stats = train(cfg)
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
