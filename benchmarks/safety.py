@@ -36,6 +36,8 @@ runs all finished are read back without training, the others are trained there.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +56,7 @@ from sweeps import (  # noqa: E402
     training_minutes,
 )
 
+from torchrl_safe_marl import evaluate  # noqa: E402
 from torchrl_safe_marl.report import Run, find_runs  # noqa: E402
 from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
 
@@ -188,6 +191,40 @@ def table(results: list[Result]) -> str:
     return "\n".join(lines)
 
 
+def layer_at_evaluation(baseline: Result, safe: Result, episodes: int) -> str:
+    """MADDPG's final policies evaluated alone and behind the layer, on the same worlds.
+
+    For every seed the MADDPG run's last checkpoint is evaluated
+    (``python -m torchrl_safe_marl.evaluate``, ``episodes`` worlds) without a layer and
+    with ``layer=<constraint_model.pt>``, the learned model that the Safe-MADDPG run
+    of the same seed fitted: the layer added to a policy trained without it.
+    """
+    models = {run.seed: run.path / "constraint_model.pt" for run in safe.runs}
+    rows = {"alone": [], "behind": []}
+    for run in baseline.runs:
+        if run.seed not in models:
+            continue
+        options = [f"checkpoint={run.path}", f"episodes={episodes}", "plots=0", f"out={run.path}"]
+        with contextlib.redirect_stdout(io.StringIO()):
+            rows["alone"].append(evaluate.main(options)["checkpoint"])
+            rows["behind"].append(
+                evaluate.main([*options, f"layer={models[run.seed]}"])["checkpoint"]
+            )
+    cells = {
+        name: (
+            mean_std([r["collisions"] for r in values], 2),
+            mean_std([r["episode_reward"] for r in values]),
+        )
+        for name, values in rows.items()
+    }
+    alone = np.mean([r["collisions"] for r in rows["alone"]])
+    behind = np.mean([r["collisions"] for r in rows["behind"]])
+    return (
+        f"| {baseline.env} | {len(rows['alone'])} | {cells['alone'][0]} | {cells['alone'][1]} "
+        f"| {cells['behind'][0]} | {cells['behind'][1]} | {100 * reduction(behind, alone):.0f} % |"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
@@ -201,6 +238,9 @@ def main() -> None:
         default=None,
         metavar="DIR",
         help="read the finished sweeps under DIR instead of training them again",
+    )
+    parser.add_argument(
+        "--eval-episodes", type=int, default=200, help="worlds of the layer-at-evaluation table"
     )
     parser.add_argument(
         "--envs",
@@ -250,6 +290,18 @@ def main() -> None:
             ylabel=f"cumulative collisions during training, {env}",
         )
         print(f"cumulative collisions plot: {path}")
+    print()
+    print(
+        f"MADDPG's final policies behind the layer at evaluation only ({args.eval_episodes} "
+        "worlds, the learned model of the Safe-MADDPG run of the same seed):\n"
+    )
+    print(
+        "| env | seeds | collisions / episode, alone | reward, alone "
+        "| collisions, behind the layer | reward, behind the layer | collisions avoided |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for env in envs:
+        print(layer_at_evaluation(by_key[env, MADDPG], by_key[env, SAFE], args.eval_episodes))
     print()
     for env in envs:
         for met, line in checks(by_key[env, SAFE], by_key[env, MADDPG]):

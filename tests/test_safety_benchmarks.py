@@ -124,3 +124,31 @@ def test_a_sweep_is_complete_only_once_every_run_saved_its_last_frame(tmp_path) 
     assert not is_complete(tmp_path, 2)
     (tmp_path / "1" / "checkpoints" / "checkpoint_000001000.pt").write_bytes(b"")
     assert is_complete(tmp_path, 2)
+
+
+def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(tmp_path) -> None:
+    from app_config import compose_config
+
+    from torchrl_safe_marl.train import train
+
+    pretrain = [override for override in TINY_ROUNDS if override.startswith("safety.")]
+    tiny = [
+        *(override for override in TINY_ROUNDS if override not in pretrain),
+        "collector.total_frames=400",
+        "collector.init_random_frames=200",
+        "eval.interval_frames=400",
+        "eval.episodes=4",
+        "checkpoint.interval_frames=400",
+        "progress_bar=false",
+    ]
+    runs = {}
+    for setting, overrides in ((safety.MADDPG, []), (safety.SAFE, ["safety=learned", *pretrain])):
+        run_dir = tmp_path / setting
+        run_dir.mkdir()
+        train(compose_config([*tiny, *overrides], run_dir))
+        runs[setting] = safety.Result("navigation", setting, [Run(run_dir, setting, 0)])
+    row = safety.layer_at_evaluation(runs[safety.MADDPG], runs[safety.SAFE], episodes=50)
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[:2] == ["navigation", "1"]
+    alone, behind = (float(cell.split("±")[0]) for cell in (cells[2], cells[4]))
+    assert behind < alone  # the untrained policy collides; the layer removes some of it
