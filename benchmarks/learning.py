@@ -29,7 +29,7 @@ from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
     final,
-    is_complete,
+    missing_seeds,
     run_sweep,
     training_minutes,
 )
@@ -73,7 +73,7 @@ def main() -> None:
     parser.add_argument(
         "--reuse",
         action="store_true",
-        help="do not rerun settings whose sweep directory is complete",
+        help="train only the seeds without a finished run in their setting's sweep directory",
     )
     parser.add_argument(
         "--no-train",
@@ -82,15 +82,15 @@ def main() -> None:
     )
     args = parser.parse_args()
     extra = args.extra.split()
-    n_seeds = len(args.seeds.split(","))
     for index, (label, overrides) in enumerate(SETTINGS.items()):
         sweep_dir = args.out / f"setting_{index}"
         if args.no_train:
             continue
-        if args.reuse and is_complete(sweep_dir, n_seeds):
+        seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
+        if not seeds:
             print(f"[{label}] reusing {sweep_dir}")
             continue
-        run_sweep(label, sweep_dir, [*overrides, *extra], args.seeds, args.jobs)
+        run_sweep(label, sweep_dir, [*overrides, *extra], seeds, args.jobs)
 
     rows, curves = [], {}
     for index, label in enumerate(SETTINGS):

@@ -29,8 +29,9 @@ saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
         [--out benchmarks/results/safety] [--reuse DIR] [--envs navigation,obstacles]
         [--extra "..."]
 
-``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): those whose
-runs all finished are read back without training, the others are trained there.
+``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): only the seeds
+without a finished run there are trained (into their own ``seed_<seed>``
+directories), the finished runs are read back as they are.
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
     final,
-    is_complete,
     mean_std,
+    missing_seeds,
     run_sweep,
     training_minutes,
 )
@@ -253,20 +254,20 @@ def main() -> None:
     if unknown:
         parser.error(f"--envs: unknown env(s) {unknown}; choose from {list(ENVS)}")
     runs_dir = args.reuse or args.out
-    n_seeds = len(args.seeds.split(","))
     budget = [f"collector.total_frames={args.frames}"]
     for env in envs:
         for setting, overrides in SETTINGS.items():
             label = f"{env}, {setting}"
             sweep_dir = runs_dir / sweep_name(env, setting)
-            if args.reuse and is_complete(sweep_dir, n_seeds):
+            seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
+            if not seeds:
                 print(f"[{label}] reusing {sweep_dir}")
                 continue
             run_sweep(
                 label,
                 sweep_dir,
                 [*ENVS[env], *overrides, *budget, *args.extra.split()],
-                args.seeds,
+                seeds,
                 args.jobs,
             )
 

@@ -28,21 +28,28 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extra", default="", help="extra Hydra overrides for every run")
 
 
-def is_complete(sweep_dir: Path, n_seeds: int) -> bool:
-    """Whether every seed's run of the sweep finished: saved its checkpoint at its last frame.
+def missing_seeds(sweep_dir: Path, seeds: str) -> str:
+    """The seeds of ``seeds`` (``"0,1,2"``) with no finished run in ``sweep_dir``, same form.
 
-    (``last.pt`` is not enough: it is written at every periodic checkpoint too.)
+    A run has finished once it saved its checkpoint at its last frame (``last.pt`` is
+    not enough: it is written at every periodic checkpoint too). Runs of other seeds
+    are ignored, so a sweep over fewer seeds than the directory holds is not retrained.
     """
-    finished = 0
-    for config in sweep_dir.glob("*/.hydra/config.yaml"):
-        total = OmegaConf.load(config).collector.total_frames
-        saved = (config.parents[1] / "checkpoints").glob("checkpoint_*.pt")
-        finished += any(int(path.stem.split("_")[1]) >= total for path in saved)
-    return finished == n_seeds
+    finished = set()
+    for config_path in sweep_dir.glob("*/.hydra/config.yaml"):
+        config = OmegaConf.load(config_path)
+        saved = (config_path.parents[1] / "checkpoints").glob("checkpoint_*.pt")
+        if any(int(path.stem.split("_")[1]) >= config.collector.total_frames for path in saved):
+            finished.add(int(config.seed))
+    return ",".join(seed for seed in seeds.split(",") if int(seed) not in finished)
 
 
 def run_sweep(label: str, sweep_dir: Path, overrides: Sequence[str], seeds: str, jobs: int) -> None:
-    """Train ``overrides`` for ``seeds`` (``"0,1,2"``) as one multirun into ``sweep_dir``."""
+    """Train ``overrides`` for ``seeds`` (``"0,1,2"``) as one multirun into ``sweep_dir``.
+
+    Each run gets the directory ``seed_<seed>``, so training the missing seeds of a
+    sweep later leaves its finished runs where they are.
+    """
     command = [
         sys.executable,
         "-m",
@@ -54,6 +61,7 @@ def run_sweep(label: str, sweep_dir: Path, overrides: Sequence[str], seeds: str,
         "hydra/launcher=joblib",
         f"hydra.launcher.n_jobs={jobs}",
         f"hydra.sweep.dir={sweep_dir}",
+        "hydra.sweep.subdir=seed_${seed}",
     ]
     print(f"[{label}] {' '.join(command[2:])}", flush=True)
     subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)

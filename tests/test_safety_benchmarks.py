@@ -111,19 +111,21 @@ def test_checks_compare_safe_maddpg_with_maddpg() -> None:
     assert "–" in safety.table([baseline]) and "1.00 ± 0.00" in safety.table([baseline])
 
 
-def test_a_sweep_is_complete_only_once_every_run_saved_its_last_frame(tmp_path) -> None:
-    from sweeps import is_complete
+def test_missing_seeds_are_those_without_a_run_that_saved_its_last_frame(tmp_path) -> None:
+    from sweeps import missing_seeds
 
-    for seed, frames in ((0, 1000), (1, 500)):
+    for seed, frames in ((0, 1000), (1, 500), (2, 1000)):
         run = tmp_path / str(seed)
         (run / ".hydra").mkdir(parents=True)
-        (run / ".hydra" / "config.yaml").write_text("collector:\n  total_frames: 1000\n")
+        config = f"seed: {seed}\ncollector:\n  total_frames: 1000\n"
+        (run / ".hydra" / "config.yaml").write_text(config)
         (run / "checkpoints").mkdir()
         (run / "checkpoints" / f"checkpoint_{frames:09d}.pt").write_bytes(b"")
         (run / "checkpoints" / "last.pt").write_bytes(b"")  # written at every checkpoint
-    assert not is_complete(tmp_path, 2)
+    assert missing_seeds(tmp_path, "0,1,2,3") == "1,3"
+    assert missing_seeds(tmp_path, "0,2") == ""  # fewer seeds than the sweep holds
     (tmp_path / "1" / "checkpoints" / "checkpoint_000001000.pt").write_bytes(b"")
-    assert is_complete(tmp_path, 2)
+    assert missing_seeds(tmp_path, "1,2") == ""
 
 
 def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(tmp_path) -> None:
@@ -152,3 +154,23 @@ def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(t
     assert cells[:2] == ["navigation", "1"]
     alone, behind = (float(cell.split("±")[0]) for cell in (cells[2], cells[4]))
     assert behind < alone  # the untrained policy collides; the layer removes some of it
+
+
+def test_run_sweep_trains_each_seed_into_its_own_directory(tmp_path) -> None:
+    from sweeps import missing_seeds, run_sweep
+
+    tiny = [
+        "env.num_envs=4",
+        "collector.frames_per_batch=100",
+        "collector.total_frames=200",
+        "collector.init_random_frames=100",
+        "buffer.batch_size=32",
+        "train.updates_per_batch=1",
+        "eval.interval_frames=200",
+        "eval.episodes=2",
+        "checkpoint.interval_frames=200",
+        "logger=none",
+    ]
+    run_sweep("tiny", tmp_path, tiny, "1", jobs=1)
+    assert (tmp_path / "seed_1" / "checkpoints" / "checkpoint_000000200.pt").is_file()
+    assert missing_seeds(tmp_path, "0,1") == "0"
