@@ -52,32 +52,35 @@ def test_reset_of_one_env_leaves_the_others_untouched() -> None:
     assert not torch.allclose(after[1], before[1])
 
 
-def test_constraints_are_clearances_of_stopping_points() -> None:
+def test_constraints_are_clearances_of_coasting_paths() -> None:
+    """Agents at rest: the path is the point itself, ``c = r_i + r_j − ‖p_i − p_j‖``."""
     env = ParticleEnv("navigation", num_envs=16, n_agents=3, seed=0)
-    td = env.rollout(5)[:, -1]["next"]
-    q = td["agents", "position"] + td["agents", "velocity"] * (0.1 / 0.25)  # [B, N, D]
-    pair_dist = torch.cdist(q, q) + torch.eye(3) * 1e9
+    td = env.reset()
+    p = td["agents", "position"]  # [B, N, D]
+    pair_dist = torch.cdist(p, p) + torch.eye(3) * 1e9
     nearest = pair_dist.sort(-1).values[..., :2]  # [B, N, 2]
     torch.testing.assert_close(td["agents", "constraint"], 0.3 - nearest, atol=1e-5, rtol=0)
 
 
 def test_constraint_jacobian_predicts_next_constraint() -> None:
-    """c(s') ≈ c(s) + jacobianᵀ a, exactly up to the curvature of the distance."""
+    """From rest, c(s') = c(s) + jacobianᵀa for a move towards the partner, and
+    c(s) + damping · jacobianᵀa for a move away (the path's start moves, not its end),
+    up to the curvature of the distance."""
     torch.manual_seed(0)
-    env = ParticleEnv("navigation", num_envs=64, n_agents=2, seed=1, n_agent_neighbors=1)
+    env = ParticleEnv("navigation", num_envs=128, n_agents=2, seed=1, n_agent_neighbors=1)
     td = env.reset()
-    action = torch.zeros(64, 2, 2)
+    action = torch.zeros(128, 2, 2)
     action[:, 0] = env.full_action_spec["agents", "action"].rand()[:, 0] * 0.2  # small move
     partner = td["agents", "constraint_partner"][:, 0, 0]  # [B]
     td["agents", "action"] = action
     next_td = env.step(td)["next"]
     apart = td["agents", "constraint"][:, 0, 0] < -0.1  # no contact force yet
     same_partner = (next_td["agents", "constraint_partner"][:, 0, 0] == partner) & apart
-    predicted = td["agents", "constraint"][:, 0, 0] + (
-        td["agents", "constraint_jacobian"][:, 0, 0] * action[:, 0]
-    ).sum(-1)
+    change = (td["agents", "constraint_jacobian"][:, 0, 0] * action[:, 0]).sum(-1)
+    approach = change > 0
+    predicted = td["agents", "constraint"][:, 0, 0] + torch.where(approach, change, 0.25 * change)
     gap = (next_td["agents", "constraint"][:, 0, 0] - predicted)[same_partner]
-    assert same_partner.sum() > 20
+    assert (same_partner & approach).sum() > 20 and (same_partner & ~approach).sum() > 20
     assert gap.abs().max() < 2e-3
 
 

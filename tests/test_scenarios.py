@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,6 @@ from torchrl_safe_marl.envs.scenarios.constraints import (
     ABSENT_VALUE,
     collision_constraints,
     neighbour_count,
-    stopping_points,
 )
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
@@ -97,33 +98,101 @@ def test_random_rollout_stays_finite(name: str) -> None:
             assert torch.isfinite(value).all()
 
 
+def path_clearance(world: World, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Gap between the coasting paths of ``rows`` and ``cols`` minus radii, ``[B, R, C]``.
+
+    Each entity coasts from ``p + v·dt`` to ``p + v·dt/d``; the pairs' relative
+    positions are sampled densely along the way (an upper bound on the exact gap).
+    """
+    fractions = np.linspace(0.0, 1.0, 2001)[:, None, None, None]
+    coast = world.dt * (1.0 + fractions * (1.0 / world.damping - 1.0))  # [S, 1, 1, 1]
+    points = world.pos[None] + world.vel[None] * coast  # [S, B, E, D]
+    offsets = points[:, :, rows, None] - points[:, :, None, cols]  # [S, B, R, C, D]
+    gap = np.linalg.norm(offsets, axis=-1).min(axis=0)
+    size = world.entities.size
+    return gap - size[rows, None] - size[None, cols]
+
+
 @pytest.mark.parametrize("name", NAMES)
-def test_constraints_are_negated_stopping_point_clearance(name: str) -> None:
+def test_constraints_are_negated_coasting_path_clearance(name: str) -> None:
     scenario, world = build(name)
     random_steps(scenario, world, 5)
     constraints = scenario.constraints(world)
-    q = stopping_points(world)  # [B, E, D]
-    size = world.entities.size
     n_agents = scenario.n_agents
-
-    def clearance(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # [B, R, C]
-        dist = np.linalg.norm(q[:, rows, None] - q[:, None, cols], axis=-1)
-        return dist - size[rows, None] - size[None, cols]
-
     agents = np.arange(n_agents)
     mates = np.ones((n_agents, n_agents), dtype=bool)
     if name == "tag":
         mates = scenario.is_pursuer[:, None] == scenario.is_pursuer[None, :]
     allowed = mates & ~np.eye(n_agents, dtype=bool)
-    agent_clearance = np.where(allowed, clearance(agents, agents), np.inf).min(axis=-1)
+    agent_clearance = np.where(allowed, path_clearance(world, agents, agents), np.inf).min(-1)
     has_mate = allowed.any(axis=-1)[None, :].repeat(world.num_envs, 0)
     np.testing.assert_allclose(
-        constraints.value[..., 0][has_mate], -agent_clearance[has_mate], atol=1e-9
+        constraints.value[..., 0][has_mate], -agent_clearance[has_mate], atol=1e-4
     )
     column = scenario.n_agent_neighbors
-    obstacle_clearance = clearance(agents, scenario.obstacle_idx).min(axis=-1)
-    np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-9)
-    assert ((constraints.value[..., 0] <= 0) == (agent_clearance >= 0))[has_mate].all()
+    obstacle_clearance = path_clearance(world, agents, scenario.obstacle_idx).min(axis=-1)
+    np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-4)
+
+
+def test_constraint_sees_an_agent_sliding_past_an_obstacle() -> None:
+    """Next position and stopping point both clear, the path between them through it."""
+    scenario, world = build("obstacles", num_envs=1, n_obstacles=1, n_agents=2)
+    world.pos[0, 0] = (-0.9, 0.1)
+    world.vel[0, 0] = (4.0, 0.0)  # next position (−0.5, 0.1), stopping point (0.7, 0.1)
+    world.pos[0, 1], world.vel[0, 1] = (0.0, -0.9), 0.0
+    world.pos[0, scenario.obstacle_idx[0]] = (0.0, 0.0)
+    world.state_changed()
+    constraints = scenario.constraints(world)
+    column = scenario.n_agent_neighbors
+    # the path passes 0.1 from the obstacle's centre: 0.15 + 0.2 − 0.1 = 0.25 into it
+    np.testing.assert_allclose(constraints.value[0, 0, column], 0.25, atol=1e-12)
+    # and only pushing the stopping point sideways (+y, away from the centre) helps
+    assert constraints.jacobian[0, 0, column, 1] < 0 and constraints.value[0, 1, column] < 0
+
+
+def test_jacobian_is_the_change_a_small_action_makes_while_moving() -> None:
+    """``c(s', a) − c(s', 0) ≈ jacobianᵀ(a_i − a_partner)`` for moving agents, to first order."""
+    scenario, world = build("obstacles", num_envs=256)
+    random_steps(scenario, world, 5)
+    constraints = scenario.constraints(world)
+    action = np.random.default_rng(2).uniform(-0.005, 0.005, (256, 3, 2))
+    after = {}
+    for name, act in {"zero": np.zeros_like(action), "small": action}.items():
+        moved = copy.deepcopy(world)
+        moved.step(scenario.action_force(moved, act))
+        after[name] = scenario.constraints(moved)
+    partner_action = np.take_along_axis(
+        action[:, None, :, :], np.maximum(constraints.partner, 0)[..., None], axis=2
+    )  # [B, N, K, A]; obstacles (partner −1) do not move
+    relative = action[:, :, None, :] - np.where(
+        constraints.partner[..., None] >= 0, partner_action, 0
+    )
+    predicted = np.einsum("bnka,bnka->bnk", constraints.jacobian, relative)
+    change = after["small"].value - after["zero"].value
+    same = (after["small"].partner == after["zero"].partner) & (constraints.value < -0.05)
+    same &= after["zero"].value < -0.05  # no contact force
+    assert same.sum() > 1000
+    relative_error = np.abs(change - predicted)[same] / np.abs(predicted[same])
+    assert np.median(relative_error) < 1e-3
+    assert np.quantile(relative_error, 0.9) < 0.05
+
+
+@pytest.mark.parametrize("name", ["navigation", "obstacles"])
+def test_satisfied_constraints_mean_no_collision_at_the_next_step(name: str) -> None:
+    """``c ≤ 0`` for every slot: the next position overlaps nothing, whatever the action."""
+    scenario = make_scenario(name, **CASES.get(name, {"n_agents": 3}))
+    world = scenario.make_world(64)
+    scenario.reset_world(world, np.arange(64), np.random.default_rng(0))
+    rng = np.random.default_rng(3)
+    safe_steps = 0
+    for _ in range(40):
+        safe = (scenario.constraints(world).value <= 0).all(axis=-1)  # [B, N]
+        action = rng.uniform(-1, 1, (world.num_envs, scenario.n_agents, scenario.action_dim))
+        world.step(scenario.action_force(world, action))
+        scenario.after_step(world)
+        assert not (safe & (scenario.info(world)["collisions"] > 0)).any()
+        safe_steps += safe.sum()
+    assert safe_steps > 0.5 * 40 * world.num_envs * scenario.n_agents
 
 
 @pytest.mark.parametrize("name", ["navigation", "obstacles", "formation", "tag"])

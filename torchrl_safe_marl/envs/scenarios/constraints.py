@@ -1,20 +1,35 @@
 """Distance-based safety constraints shared by the scenarios.
 
-The constraints are written on each agent's *stopping point* ``q = p + v·dt/damping``,
-where it would coast to rest under zero control. With mpe2's integration order
-(position first, with the old velocity) the next position does not depend on the
-action at all, so a constraint on ``p`` alone would give a safety layer nothing to
-act on. The stopping point does: one step later
+The constraints are written on each agent's *coasting path*: the segment from its
+next position ``p⁺ = p + v·dt`` (already fixed: mpe2 moves a particle with its old
+velocity before the force acts) to its *stopping point* ``q = p + v·dt/d``, where it
+would come to rest under zero control (``d`` the damping). Under zero control every
+later position lies on that segment. One step later the path runs from
+``p⁺⁺ = p⁺ + v′·dt`` to ``q′``, with
 
-    q' = p + v·dt + ((1 − d)·v + F·dt/m)·dt/d = q + F·dt²/(m·d),
+    v′ = (1 − d)·v + F·dt/m,   p⁺⁺ = p⁺ + (1 − d)·v·dt + F·dt²/m,   q′ = q + F·dt²/(m·d),
 
-which is linear in the control force ``F`` (exactly so away from contacts and the
-speed limit). Hence for a pair constraint ``c = r_i + r_j + margin − ‖q_i − q_j‖``
+both ends linear in the control force ``F`` (exactly so away from contacts and the
+speed limit). A pair constraint is ``c = r_i + r_j + margin − min_{x ∈ S_ij} ‖x‖``
+over the pair's relative path ``S_ij = [p⁺_i − p⁺_j, q_i − q_j]`` (both agents coast
+with the same damping, so it is a segment too), ``τ`` the fraction of the way to its
+closest point ``x(τ)``. During the step the pair covers the first fraction ``d`` of
+the path, so at ``s'`` the closest point is ``x(σ)``, ``σ = max(τ, d)``, and it moves
+with ``σ`` of the stopping points' displacement:
 
-    ∂c(s')/∂a_i = −(dt²/(m_i·d)) · u_ijᵀ · ∂F_i/∂a_i,   u_ij = (q_i − q_j)/‖q_i − q_j‖,
+    ∂c(s')/∂a_i = −(dt²/(m_i·d)) · σ · u_ijᵀ · ∂F_i/∂a_i,   u_ij = x(σ)/‖x(σ)‖,
 
-and the partner's sensitivity is the negated row. The same holds for obstacles
-(static, ``q = p``) and for the boundary ``±q_d + r − L ≤ 0``.
+and the partner's sensitivity is the negated row. A pair at rest has a one-point path
+and takes ``τ = 1``, the side on which a move towards the partner is predicted
+exactly (a move away changes ``c`` by ``d`` times as much). Obstacles are static (their path
+is a point); the boundary is a half-space, for which the stopping point is enough:
+``±q_d + r − L ≤ 0``.
+
+Why the path and not the stopping point alone: an agent that slides past an obstacle
+has its stopping point beyond it while its next position is inside it, so a
+constraint on ``q`` holds through the collision. With the path, ``c ≤ 0`` means the
+next position is collision-free, and zero control keeps ``c(s') ≤ c(s)`` (the next
+path is a piece of the current one), so the linearized constraints stay satisfiable.
 """
 
 from __future__ import annotations
@@ -51,6 +66,11 @@ def neighbour_count(name: str, requested: int | None, available: int) -> int:
 def stopping_points(world: World) -> np.ndarray:
     """Where each entity would coast to rest with no force, ``[B, E, D]`` (memoised)."""
     return world.memo("stopping_points", lambda: world.pos + world.vel * (world.dt / world.damping))
+
+
+def next_positions(world: World) -> np.ndarray:
+    """Where each entity is after the next step, whatever the force, ``[B, E, D]`` (memoised)."""
+    return world.memo("next_positions", lambda: world.pos + world.vel * world.dt)
 
 
 @functools.cache
@@ -103,6 +123,7 @@ def collision_constraints(
     # run along the batch. The results are [B, N, …] views.
     q = stopping_points(world).transpose(1, 2, 0)  # [E, D, B]
     q_agents = q[:n_agents]  # [N, D, B]
+    p_next = next_positions(world).transpose(1, 2, 0)  # [E, D, B]
     radius = world.entities.size
     # ∂q'/∂a = dt²/(m·d) · ∂F/∂a: [B, N, D, A], or for F = g·a the factor g_q [N]
     gain = world.dt**2 / (world.entities.mass[:n_agents] * world.damping)  # [N]
@@ -118,21 +139,33 @@ def collision_constraints(
     def add_pairs(others: np.ndarray, count: int, allowed: np.ndarray | None) -> None:
         if count == 0:
             return
-        q_others = q[as_slice(others)]  # [M, D, B]
-        offsets = [q_agents[:, None, d] - q_others[None, :, d] for d in range(dim_p)]  # [N, M, B]
-        dist = np.sqrt(squared_norm(offsets))  # [N, M, B]
+        # each pair's relative coasting path, from r⁺ = p⁺_i − p⁺_o to r_q = q_i − q_o: [N, M, B]
+        p_others, q_others = p_next[as_slice(others)], q[as_slice(others)]  # [M, D, B]
+        start = [p_next[:n_agents, None, d] - p_others[None, :, d] for d in range(dim_p)]
+        path = [q_agents[:, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
+        dot = sum(r * v for r, v in zip(start, path))
+        length = squared_norm(path)
+        # τ of x*; a pair at rest has a one-point path, whose distance grows or shrinks with
+        # the stopping point's (τ = 1): the side of the kink on which it approaches
+        along = np.where(
+            length > _EPS**2, np.clip(-dot / np.maximum(length, _EPS**2), 0.0, 1.0), 1.0
+        )
+        closest = [r + along * v for r, v in zip(start, path)]  # x*
+        dist = np.sqrt(squared_norm(closest))
         if allowed is not None:
             dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
         nearest = np.argsort(dist, axis=1)[:, :count]  # [N, count, B]
-        # The nearest partners' offsets and distances, recomputed from their positions
-        # (the same numbers), gathered by a flat take of m·B + b from [M, B].
-        flat = nearest * num_envs + np.arange(num_envs)
-        near_offset = [q_agents[:, None, d] - np.take(q_others[:, d], flat) for d in range(dim_p)]
-        near_dist = np.sqrt(squared_norm(near_offset))  # [N, count, B]
+        near_dist = np.take_along_axis(dist, nearest, axis=1)  # [N, count, B]
         clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
         value = clearance - near_dist
-        scale = np.maximum(near_dist, _EPS)
-        direction = np.stack([-offset / scale for offset in near_offset], axis=2)
+        # During the step the pair covers the first fraction d of its path, so at s′ the
+        # closest point is the one at σ = max(τ, d), and it moves with σ of the stopping
+        # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖
+        sigma = np.maximum(np.take_along_axis(along, nearest, axis=1), world.damping)
+        moved = [np.take_along_axis(r, nearest, axis=1) for r in start]
+        moved = [r + sigma * np.take_along_axis(v, nearest, axis=1) for r, v in zip(moved, path)]
+        scale = sigma / np.maximum(np.sqrt(squared_norm(moved)), _EPS)
+        direction = np.stack([-scale * x for x in moved], axis=2)
         if allowed is None:
             partners.append(np.full_like(nearest, -1))
         elif allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
