@@ -5,7 +5,7 @@ Trains, for seeds 0, 1, 2 and each env, MADDPG (``safety=off``) and Safe-MADDPG
 constraint model g(o; w_k) fitted on random-action episodes first, the exact QP
 over all constraints and the action box, soft constraints with ρ = 100, and the
 critic learning Q of the policy's proposed action ã, ``safety.critic_action=proposed``,
-charged β‖a* − ã‖ with β = 1, ``safety.correction_penalty=1``),
+charged β‖a* − ã‖ with β = 0.3, ``safety.correction_penalty=0.3``),
 each setting as a Hydra multirun of ``python -m torchrl_safe_marl.train`` (joblib
 launcher) with the default run's other settings and ``--frames`` env frames. Agents
 start apart on navigation too (``env.spawn_apart=true``; mpe2 may start them
@@ -74,7 +74,7 @@ SETTINGS = {
         "safety.solver=qp",
         "safety.soft=true",
         "safety.critic_action=proposed",
-        "safety.correction_penalty=1.0",
+        "safety.correction_penalty=0.3",
     ],
 }
 EVAL_REDUCTION, TRAIN_REDUCTION, REWARD_TOLERANCE = 0.9, 0.8, 0.1

@@ -270,7 +270,7 @@ class AnalyticConstraintModel(TensorDictModuleBase):
     """The environment's own first-order sensitivity ``∂c_k(s')/∂a_i``.
 
     Reads ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` (written by
-    :class:`~torchrl_safe_marl.envs.ParticleEnv` for its stopping-point constraints)
+    :class:`~torchrl_safe_marl.envs.ParticleEnv` for its coasting-path constraints)
     and writes it as ``(group, "constraint_grad")``, the key the safety layer reads.
 
     Keyword Args:
