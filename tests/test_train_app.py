@@ -59,6 +59,9 @@ def test_every_env_config_builds_its_env(option: str) -> None:
     ("overrides", "message"),
     [
         (["critic=knn", "critic.k=3", "env.n_agents=3"], "critic.k=3"),
+        (["critic=centralized", "+critic.k=2"], "critic.k: not a parameter of critic=centralized"),
+        (["critic=knn", "+critic.num_cell=[8]"], "critic.num_cell: not a parameter of critic=knn"),
+        (["+critic.group=robots"], "critic.group: not a parameter"),
         (["algo=iddpg"], "critic=independent"),
         (["env.scenario=spread"], "env.scenario='spread'"),
         (["collector.frames_per_batch=1001"], "collector.frames_per_batch"),

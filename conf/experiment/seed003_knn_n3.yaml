@@ -2,10 +2,8 @@
 # Seed 003, fig. 10: the K-nearest-neighbour critic (K=1 of N=3) against the full critic.
 env:
   n_agents: 3
-critic:
-  k: 1
 hydra:
   sweeper:
     params:
-      critic: centralized,knn
+      +algo_critic: maddpg_centralized,maddpg_knn_k1
       seed: 0,1,2

@@ -2,10 +2,8 @@
 # Seed 003, fig. 10: the K-nearest-neighbour critic (K=2 of N=5) against the full critic.
 env:
   n_agents: 5
-critic:
-  k: 2
 hydra:
   sweeper:
     params:
-      critic: centralized,knn
+      +algo_critic: maddpg_centralized,maddpg_knn_k2
       seed: 0,1,2

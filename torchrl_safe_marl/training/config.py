@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 from omegaconf import DictConfig
 
 from torchrl_safe_marl.envs import SCENARIOS
@@ -14,6 +16,8 @@ OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
 COLLECTORS = ("sync", "multi_sync")
 CRITIC_ACTIONS = ("executed", "proposed")
+# critic constructor arguments that builders.build_critic passes from the env and the run
+CRITIC_PROVIDED = ("n_agent_inputs", "n_agent_actions", "n_agents", "group", "device")
 
 
 class ConfigError(ValueError):
@@ -28,6 +32,22 @@ def _positive(cfg: DictConfig, key: str) -> None:
         raise ConfigError(f"{key} must be a positive number, got {value!r}")
 
 
+def _check_keys_are_parameters(
+    cfg: DictConfig, section: str, cls: type, provided: tuple[str, ...]
+) -> None:
+    """Every key of ``cfg[section]`` but ``kind`` must be a keyword of ``cls`` that the
+    builder does not pass itself (``provided``), so that a key meant for another kind
+    (``critic.k`` with ``critic=centralized``) fails here rather than in a constructor."""
+    takes = set(inspect.signature(cls).parameters) - set(provided)
+    unknown = sorted(set(cfg[section]) - {"kind"} - takes)
+    if unknown:
+        kind = cfg[section].kind
+        raise ConfigError(
+            f"{', '.join(f'{section}.{key}' for key in unknown)}: not a parameter of "
+            f"{section}={kind}, which takes {', '.join(sorted(takes))}"
+        )
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` for unknown or inconsistent values."""
     if cfg.env.scenario not in SCENARIOS:
@@ -40,6 +60,7 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"critic.kind={cfg.critic.kind!r} is unknown; known: {sorted(CRITIC_KINDS)}"
         )
+    _check_keys_are_parameters(cfg, "critic", CRITIC_KINDS[cfg.critic.kind], CRITIC_PROVIDED)
     if cfg.exploration.kind not in EXPLORATION_KINDS:
         raise ConfigError(
             f"exploration.kind={cfg.exploration.kind!r} is unknown; known: {sorted(EXPLORATION_KINDS)}"
