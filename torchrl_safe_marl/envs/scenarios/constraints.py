@@ -145,25 +145,27 @@ def collision_constraints(
         path = [q_agents[:, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
         dot = sum(r * v for r, v in zip(start, path))
         length = squared_norm(path)
-        # τ of x*; a pair at rest has a one-point path, whose distance grows or shrinks with
-        # the stopping point's (τ = 1): the side of the kink on which it approaches
-        along = np.where(
-            length > _EPS**2, np.clip(-dot / np.maximum(length, _EPS**2), 0.0, 1.0), 1.0
-        )
-        closest = [r + along * v for r, v in zip(start, path)]  # x*
-        dist = np.sqrt(squared_norm(closest))
+        along = np.clip(-dot / np.maximum(length, _EPS**2), 0.0, 1.0)  # τ of x(τ), the closest
+        # ‖x(τ)‖² = ‖r⁺‖² + τ·(2·r⁺·v + τ·‖v‖²), v = r_q − r⁺
+        dist = np.sqrt(np.maximum(squared_norm(start) + along * (2.0 * dot + along * length), 0.0))
         if allowed is not None:
             dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
         nearest = np.argsort(dist, axis=1)[:, :count]  # [N, count, B]
-        near_dist = np.take_along_axis(dist, nearest, axis=1)  # [N, count, B]
+        # the nearest partners' entries, gathered by a flat take of (i·M + m)·B + b from [N, M, B]
+        flat = (np.arange(n_agents)[:, None, None] * dist.shape[1] + nearest) * num_envs
+        flat += np.arange(num_envs)
+        near_dist = np.take(dist, flat)  # [N, count, B]
         clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
         value = clearance - near_dist
         # During the step the pair covers the first fraction d of its path, so at s′ the
         # closest point is the one at σ = max(τ, d), and it moves with σ of the stopping
-        # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖
-        sigma = np.maximum(np.take_along_axis(along, nearest, axis=1), world.damping)
-        moved = [np.take_along_axis(r, nearest, axis=1) for r in start]
-        moved = [r + sigma * np.take_along_axis(v, nearest, axis=1) for r, v in zip(moved, path)]
+        # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖. A pair at rest has a
+        # one-point path, whose distance moves with the stopping point's when the pair
+        # approaches (σ = 1: the side of the kink that a move towards the partner is on).
+        sigma = np.where(
+            np.take(length, flat) > 0, np.maximum(np.take(along, flat), world.damping), 1.0
+        )
+        moved = [np.take(r, flat) + sigma * np.take(v, flat) for r, v in zip(start, path)]
         scale = sigma / np.maximum(np.sqrt(squared_norm(moved)), _EPS)
         direction = np.stack([-scale * x for x in moved], axis=2)
         if allowed is None:
