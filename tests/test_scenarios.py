@@ -101,14 +101,18 @@ def test_random_rollout_stays_finite(name: str) -> None:
 def path_clearance(world: World, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Gap between the coasting paths of ``rows`` and ``cols`` minus radii, ``[B, R, C]``.
 
-    Each entity coasts from ``p + v·dt`` to ``p + v·dt/d``; the pairs' relative
-    positions are sampled densely along the way (an upper bound on the exact gap).
+    Each entity coasts from ``p + v·dt`` to ``p + v·dt/d``; the gap is the distance from
+    the origin of the segment between the pair's relative start and end points.
     """
-    fractions = np.linspace(0.0, 1.0, 2001)[:, None, None, None]
-    coast = world.dt * (1.0 + fractions * (1.0 / world.damping - 1.0))  # [S, 1, 1, 1]
-    points = world.pos[None] + world.vel[None] * coast  # [S, B, E, D]
-    offsets = points[:, :, rows, None] - points[:, :, None, cols]  # [S, B, R, C, D]
-    gap = np.linalg.norm(offsets, axis=-1).min(axis=0)
+    start = world.pos + world.vel * world.dt  # [B, E, D]
+    end = world.pos + world.vel * (world.dt / world.damping)
+    a = start[:, rows, None] - start[:, None, cols]  # [B, R, C, D]
+    b = end[:, rows, None] - end[:, None, cols]
+    length = np.einsum("...d,...d->...", b - a, b - a)
+    t = np.where(
+        length > 0, -np.einsum("...d,...d->...", a, b - a) / np.where(length > 0, length, 1), 0
+    )
+    gap = np.linalg.norm(a + np.clip(t, 0.0, 1.0)[..., None] * (b - a), axis=-1)
     size = world.entities.size
     return gap - size[rows, None] - size[None, cols]
 
@@ -127,11 +131,12 @@ def test_constraints_are_negated_coasting_path_clearance(name: str) -> None:
     agent_clearance = np.where(allowed, path_clearance(world, agents, agents), np.inf).min(-1)
     has_mate = allowed.any(axis=-1)[None, :].repeat(world.num_envs, 0)
     np.testing.assert_allclose(
-        constraints.value[..., 0][has_mate], -agent_clearance[has_mate], atol=1e-4
+        constraints.value[..., 0][has_mate], -agent_clearance[has_mate], atol=1e-9
     )
     column = scenario.n_agent_neighbors
     obstacle_clearance = path_clearance(world, agents, scenario.obstacle_idx).min(axis=-1)
-    np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-4)
+    np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-9)
+    assert ((constraints.value[..., 0] <= 0) == (agent_clearance >= 0))[has_mate].all()
 
 
 def test_constraint_sees_an_agent_sliding_past_an_obstacle() -> None:

@@ -20,7 +20,7 @@ with ``σ`` of the stopping points' displacement:
     ∂c(s')/∂a_i = −(dt²/(m_i·d)) · σ · u_ijᵀ · ∂F_i/∂a_i,   u_ij = x(σ)/‖x(σ)‖,
 
 and the partner's sensitivity is the negated row. A pair at rest has a one-point path
-and takes ``τ = 1``, the side on which a move towards the partner is predicted
+and takes ``σ = 1``, the side on which a move towards the partner is predicted
 exactly (a move away changes ``c`` by ``d`` times as much). Obstacles are static (their path
 is a point); the boundary is a half-space, for which the stopping point is enough:
 ``±q_d + r − L ≤ 0``.
