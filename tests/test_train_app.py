@@ -93,7 +93,9 @@ def test_tiny_run_writes_logs_and_checkpoints(tmp_path: Path) -> None:
         "checkpoint_000000200.pt",
         "checkpoint_000000400.pt",
     ]
-    assert list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    steps, rewards = report.read_scalars(tmp_path)["eval/episode_reward"]
+    assert list(steps) == [200, 400]  # the last round's evaluation is the final one, once
+    assert rewards[-1] == pytest.approx(stats["episode_reward"])
     state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert state["counters"] == {"frames": 400, "updates": 6}  # rounds at 200, 300, 400 frames
 

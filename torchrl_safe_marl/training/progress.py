@@ -48,7 +48,9 @@ def print_summary(cfg: DictConfig, stats: dict[str, float], checkpoint: Path) ->
 
 class PeriodicEvaluation:
     """Deterministic evaluation every ``cfg.eval.interval_frames`` and checkpoints every
-    ``cfg.checkpoint.interval_frames``, both logged; once more each at the end of the run.
+    ``cfg.checkpoint.interval_frames``, both logged; once more each at the end of the run
+    (the round that reaches ``cfg.collector.total_frames`` leaves both to :meth:`finish`, so
+    the last policy is evaluated and saved once).
 
     Args:
         cfg (DictConfig): the run's config.
@@ -73,6 +75,8 @@ class PeriodicEvaluation:
 
     def after_round(self, frames: int) -> dict[str, float]:
         """Evaluate and checkpoint if due at ``frames``; the latest evaluation metrics."""
+        if frames >= self.cfg.collector.total_frames:
+            return self.stats
         if frames >= self.next_eval:
             self.stats = self.evaluate()
             log_scalars(self.logger, "eval", self.stats, frames)
