@@ -8,6 +8,7 @@ own sweep directory, which :func:`torchrl_safe_marl.report.find_runs` reads back
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -48,14 +49,17 @@ def run_sweep(label: str, sweep_dir: Path, overrides: Sequence[str], seeds: str,
     """Train ``overrides`` for ``seeds`` (``"0,1,2"``) as one multirun into ``sweep_dir``.
 
     Each run gets the directory ``seed_<seed>``, so training the missing seeds of a
-    sweep later leaves its finished runs where they are.
+    sweep later leaves its finished runs where they are. The cores are shared out
+    between the ``jobs`` runs (``torch_threads``) unless ``overrides`` set it.
     """
+    threads = max(1, (os.cpu_count() or 1) // jobs)
     command = [
         sys.executable,
         "-m",
         "torchrl_safe_marl.train",
         "-m",
         f"seed={seeds}",
+        f"torch_threads={threads}",
         *overrides,
         "progress_bar=false",
         "hydra/launcher=joblib",

@@ -14,7 +14,7 @@ defaults:
 
 seed: 0                      # seeds torch, the envs and the replay buffer sampling
 device: cpu                  # where the networks and the update run
-torch_threads: 1             # intra-op threads; small MLPs run fastest on one
+torch_threads: 2             # intra-op threads of the update; 1 per run when a sweep runs a run per core
 
 buffer:
   size: 1_000_000            # replay capacity in frames (MADDPG: 1e6)

@@ -12,9 +12,12 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def compose_config(overrides: Sequence[str] = (), run_dir: Path | str | None = None) -> DictConfig:
-    """``conf/config.yaml`` with ``overrides``, and ``run_dir`` set as a Hydra run sets it."""
+    """``conf/config.yaml`` with ``overrides``, and ``run_dir`` set as a Hydra run sets it.
+
+    One intra-op thread, since the suite runs a test per core (``pytest -n 2``).
+    """
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=list(overrides))
+        cfg = compose("config", overrides=["torch_threads=1", *overrides])
     with open_dict(cfg):
         cfg.run_dir = str(run_dir or "unused")
     return cfg

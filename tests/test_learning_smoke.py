@@ -17,7 +17,6 @@ MARGIN = 15.0  # eval reward gain over the random policy that counts as learning
 def test_short_maddpg_run_beats_the_random_policy_on_navigation(tmp_path: Path) -> None:
     overrides = [
         f"collector.total_frames={FRAMES}",
-        "collector.init_random_frames=5000",
         "buffer.size=100000",
         f"eval.interval_frames={FRAMES}",
         "eval.episodes=200",

@@ -133,9 +133,9 @@ def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(t
 
     from torchrl_safe_marl.train import train
 
-    pretrain = [override for override in TINY_ROUNDS if override.startswith("safety.")]
+    pretrain = ["safety.pretrain.episodes=400", "safety.pretrain.epochs=3"]  # a usable model
     tiny = [
-        *(override for override in TINY_ROUNDS if override not in pretrain),
+        *(override for override in TINY_ROUNDS if not override.startswith("safety.")),
         "collector.total_frames=400",
         "collector.init_random_frames=200",
         "eval.interval_frames=400",
@@ -149,7 +149,7 @@ def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(t
         run_dir.mkdir()
         train(compose_config([*tiny, *overrides], run_dir))
         runs[setting] = safety.Result("navigation", setting, [Run(run_dir, setting, 0)])
-    row = safety.layer_at_evaluation(runs[safety.MADDPG], runs[safety.SAFE], episodes=50)
+    row = safety.layer_at_evaluation(runs[safety.MADDPG], runs[safety.SAFE], episodes=200)
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[:2] == ["navigation", "1"]
     alone, behind = (float(cell.split("±")[0]) for cell in (cells[2], cells[4]))

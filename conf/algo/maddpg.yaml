@@ -9,4 +9,4 @@ others_actions: batch      # batch: other agents' actions from the replay batch 
 policy_reg_coef: 0.001     # 1e-3·mean(pre-tanh action²), the reference implementation's regulariser
 max_grad_norm: 0.5         # gradient clipping (reference implementation: 0.5)
 share_params: true         # one actor for all agents (homogeneous teams; learns faster on navigation)
-num_cells: [64, 64]        # actor hidden layers (paper 2×64; seed 003 uses 2×128)
+num_cells: [128, 128]      # actor hidden layers (seed 003's table 1; the MADDPG paper 2×64)

@@ -20,7 +20,7 @@ algo:
   lr_critic: 0.01            # Adam learning rate of the baseline
   max_grad_norm: 1.0         # gradient clipping of each network
   share_params: true         # one policy for all agents (homogeneous teams)
-  num_cells: [64, 64]        # policy hidden layers
+  num_cells: [128, 128]      # policy hidden layers
   init_scale: 0.5            # initial σ of the truncated-normal policy (learned, state-independent)
 
 collector:
