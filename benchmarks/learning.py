@@ -7,7 +7,12 @@ beside the random policy and the scripted reference controller measured on the
 same evaluation worlds, and saves the learning curves (mean with a ±1 std band).
 
     python benchmarks/learning.py [--seeds 0,1,2] [--jobs 1] [--extra "collector.total_frames=…"]
-        [--reuse | --no-train]
+        [--reuse | --no-train] [--read-at FRAMES]
+
+``--read-at FRAMES`` reads each run's periodic evaluation at ``FRAMES`` instead of its
+final one, so runs longer than the default are read at the default run's length too
+(a run is the same as a shorter one up to there: the run's length changes nothing
+before its end).
 
 Target (default MADDPG): at least −28.7 (85 % of the way from the random policy,
 about −75.5, to the scripted controller, about −20.4), mean over 3 seeds.
@@ -35,7 +40,7 @@ from sweeps import (  # noqa: E402
 )
 
 from torchrl_safe_marl.envs.scripted import NavigationController  # noqa: E402
-from torchrl_safe_marl.report import find_runs, save_curves, summary_table  # noqa: E402
+from torchrl_safe_marl.report import Run, find_runs, save_curves, summary_table  # noqa: E402
 from torchrl_safe_marl.training import builders  # noqa: E402
 from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
 
@@ -45,6 +50,17 @@ SETTINGS = {
     "MADDPG, KNN critic K=1": ["critic=knn", "critic.k=1"],
 }
 TARGET = -28.7
+
+
+def reward_at(run: Run, frames: int | None) -> float:
+    """The run's evaluation reward logged at ``frames`` (its final one if ``None``)."""
+    if frames is None:
+        return final(run, "eval/episode_reward")
+    steps, values = run.scalars["eval/episode_reward"]
+    matches = np.flatnonzero(steps == frames)
+    if not matches.size:
+        raise SystemExit(f"{run.path}: no evaluation at {frames} frames (logged: {list(steps)})")
+    return float(values[matches[0]])
 
 
 def baselines(extra: list[str]) -> dict[str, float]:
@@ -76,6 +92,12 @@ def main() -> None:
         help="train only the seeds without a finished run in their setting's sweep directory",
     )
     parser.add_argument(
+        "--read-at",
+        type=int,
+        default=None,
+        help="read the evaluation logged at this many frames instead of the final one",
+    )
+    parser.add_argument(
         "--no-train",
         action="store_true",
         help="only read the sweeps under --out as they are, finished or not",
@@ -99,16 +121,18 @@ def main() -> None:
             for run in find_runs(args.out / f"setting_{index}")
             if "eval/episode_reward" in run.scalars
         ]
-        finals = [final(run, "eval/episode_reward") for run in runs]
+        finals = [reward_at(run, args.read_at) for run in runs]
         minutes = [training_minutes(run) for run in runs]
-        frames = min((int(run.scalars["eval/episode_reward"][0][-1]) for run in runs), default=0)
+        frames = args.read_at or min(
+            (int(run.scalars["eval/episode_reward"][0][-1]) for run in runs), default=0
+        )
         rows.append((label, len(runs), np.mean(finals), np.std(finals), np.mean(minutes), frames))
         for run in runs:
             run.setting = label
         curves[label] = runs
     print(summary_table([run for runs in curves.values() for run in runs]))
     print()
-    print("| setting | seeds | frames | last eval episode reward | minutes per run |")
+    print("| setting | seeds | frames | eval episode reward | minutes per run |")
     print("|---|---|---|---|---|")
     for label, n_runs, mean, std, minutes, frames in rows:
         print(f"| {label} | {n_runs} | {frames:,} | {mean:.1f} ± {std:.1f} | {minutes:.1f} |")
