@@ -59,7 +59,7 @@ def reward_at(run: Run, frames: int | None) -> float:
     steps, values = run.scalars["eval/episode_reward"]
     matches = np.flatnonzero(steps == frames)
     if not matches.size:
-        raise SystemExit(f"{run.path}: no evaluation at {frames} frames (logged: {list(steps)})")
+        raise SystemExit(f"{run.path}: no evaluation at {frames} frames (logged: {steps.tolist()})")
     return float(values[matches[0]])
 
 
