@@ -230,7 +230,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
     parser.add_argument(
-        "--frames", type=int, default=700_000, help="env frames per run (the default run's)"
+        "--frames", type=int, default=700_000, help="env frames per run (700k: the README's runs)"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
     parser.add_argument(
