@@ -22,10 +22,10 @@ Both loops use the same skeleton (collect a batch → ``buffer.extend`` (ours: o
 the keys ``builders.replay_keys`` names, as ``train.py`` does) →
 ``exploration.step`` → ``--updates-per-batch`` gradient steps on minibatches of
 ``--batch-size`` → ``collector.update_policy_weights_()``), the same schedule,
-networks (ReLU MLPs of ``algo.num_cells`` / ``critic.num_cells``), γ, τ, learning rates, gradient clipping, exploration σ
-schedule (all from ``conf/``) and random warm-up frames (none by default: training
-starts once the buffer holds a minibatch, as in the tutorial); the reference follows the
-tutorial in its update (one backward and clipping per loss) and its loss
+networks (ReLU MLPs of ``algo.num_cells`` / ``critic.num_cells``), γ, τ, learning
+rates, gradient clipping, exploration σ schedule (all from ``conf/``) and random
+warm-up frames (none by default: training starts once the buffer holds a minibatch,
+as in the tutorial); the reference follows the tutorial in its update (one backward and clipping per loss) and its loss
 (``DDPGLoss`` with ``delay_value=True`` and no target actor; every agent's action
 recomputed by the current actors in the actor loss).
 

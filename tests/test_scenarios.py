@@ -109,9 +109,7 @@ def path_clearance(world: World, rows: np.ndarray, cols: np.ndarray) -> np.ndarr
     a = start[:, rows, None] - start[:, None, cols]  # [B, R, C, D]
     b = end[:, rows, None] - end[:, None, cols]
     length = np.einsum("...d,...d->...", b - a, b - a)
-    t = np.where(
-        length > 0, -np.einsum("...d,...d->...", a, b - a) / np.where(length > 0, length, 1), 0
-    )
+    t = -np.einsum("...d,...d->...", a, b - a) / np.where(length > 0, length, 1)  # 0 if a == b
     gap = np.linalg.norm(a + np.clip(t, 0.0, 1.0)[..., None] * (b - a), axis=-1)
     size = world.entities.size
     return gap - size[rows, None] - size[None, cols]
