@@ -5,7 +5,8 @@ Trains, for seeds 0, 1, 2 and each env, MADDPG (``safety=off``) and Safe-MADDPG
 constraint model g(o; w_k) fitted on random-action episodes first, the exact QP
 over all constraints and the action box, soft constraints with ρ = 100, and the
 critic learning Q of the policy's proposed action ã, ``safety.critic_action=proposed``,
-charged β‖a* − ã‖ with β = 0.3, ``safety.correction_penalty=0.3``),
+charged β‖a* − ã‖, ``safety.correction_penalty``, with the task's β of
+:data:`CORRECTION_PENALTY`),
 each setting as a Hydra multirun of ``python -m torchrl_safe_marl.train`` (joblib
 launcher) with the default run's other settings and ``--frames`` env frames. Agents
 start apart on navigation too (``env.spawn_apart=true``; mpe2 may start them
@@ -74,9 +75,14 @@ SETTINGS = {
         "safety.solver=qp",
         "safety.soft=true",
         "safety.critic_action=proposed",
-        "safety.correction_penalty=0.3",
     ],
 }
+# β of Safe-MADDPG per task. Among agents alone (navigation) every correction is a
+# conflict the agents can avoid by coordinating, and a full charge teaches them to;
+# beside static obstacles the layer must also move agents around the obstacles, and a
+# full charge teaches them to keep away from the obstacles and the landmarks beside
+# them, so the charge is lower. Chosen on seed 0 pilots (README, "Does it make MADDPG safe?").
+CORRECTION_PENALTY = {"navigation": 1.0, "obstacles": 0.3}
 EVAL_REDUCTION, TRAIN_REDUCTION, REWARD_TOLERANCE = 0.9, 0.8, 0.1
 
 
@@ -258,6 +264,9 @@ def main() -> None:
     for env in envs:
         for setting, overrides in SETTINGS.items():
             label = f"{env}, {setting}"
+            charge = (
+                [f"safety.correction_penalty={CORRECTION_PENALTY[env]}"] if setting == SAFE else []
+            )
             sweep_dir = runs_dir / sweep_name(env, setting)
             seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
             if not seeds:
@@ -266,7 +275,7 @@ def main() -> None:
             run_sweep(
                 label,
                 sweep_dir,
-                [*ENVS[env], *overrides, *budget, *args.extra.split()],
+                [*ENVS[env], *overrides, *charge, *budget, *args.extra.split()],
                 seeds,
                 args.jobs,
             )
