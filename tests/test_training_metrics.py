@@ -6,6 +6,7 @@ import pytest
 import torch
 from app_config import compose_config
 
+from torchrl_safe_marl.envs import make_env
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.metrics import completed_episodes, mean_of
 
@@ -31,3 +32,38 @@ def test_mean_collisions_times_episodes_is_the_batch_total() -> None:
     assert stats["episodes"] == 12
     assert total > 0
     assert stats["collisions"] * stats["episodes"] == pytest.approx(total)
+
+
+def test_chasing_in_one_group_reports_each_teams_reward() -> None:
+    """3 v 1 in one group: the pursuers' and the evader's rewards add up to the total."""
+    cfg = compose_config(["env=tag_3v1", "env.num_envs=8"])
+    env = builders.build_env(cfg, seed=0)
+    teams = builders.agents_of(env).teams
+    assert teams == {"pursuers": slice(0, 3), "evaders": slice(3, 4)}
+    torch.manual_seed(0)
+    batch = env.rollout(
+        cfg.env.max_steps,
+        lambda td: td.update(env.full_action_spec.rand()),
+        break_when_any_done=False,
+    )
+    summaries = completed_episodes(batch, "agents", teams)
+    reward = batch["next", "agents", "reward"]  # [B, T, N, 1]
+    torch.testing.assert_close(
+        summaries["pursuers_episode_reward"], reward[:, :, :3].sum((1, 2, 3))
+    )
+    torch.testing.assert_close(summaries["evaders_episode_reward"], reward[:, :, 3:].sum((1, 2, 3)))
+    torch.testing.assert_close(
+        summaries["pursuers_episode_reward"] + summaries["evaders_episode_reward"],
+        summaries["episode_reward"],
+    )
+    assert "pursuers_episode_reward" not in completed_episodes(batch, "agents")
+
+
+def test_teams_of_a_group_are_slices_of_its_own_agent_axis() -> None:
+    env = make_env({"scenario": "tag", "num_envs": 2, "n_pursuers": 2, "n_evaders": 3})
+    assert env.teams_of("pursuers") == {"pursuers": slice(0, 2)}
+    assert env.teams_of("evaders") == {"evaders": slice(0, 3)}
+    with pytest.raises(KeyError, match="agents"):
+        env.teams_of("agents")
+    nav = make_env({"scenario": "navigation", "num_envs": 2, "group_map": "all_in_one"})
+    assert nav.teams_of("agents") == {"agents": slice(0, 3)}

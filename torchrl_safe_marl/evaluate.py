@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(options.seed)
     env = builders.build_env(cfg, seed=options.seed, num_envs=options.episodes)
-    group = builders.agents_of(env).group
+    agents = builders.agents_of(env)
+    group, teams = agents.group, agents.teams
     safety = builders.build_safety(cfg, env)
     if cfg.algo.name == "reinforce":  # the stochastic policy; its mean is the evaluated action
         actor = builders.build_stochastic_actor(cfg, env)
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     for name, candidate in policies.items():
         env.set_seed(options.seed)
         rollouts[name] = evaluation_rollout(env, candidate, max_steps)
-        summaries = first_episodes(rollouts[name], group)
+        summaries = first_episodes(rollouts[name], group, teams)
         results[name] = {
             **mean_of(summaries),
             "episode_reward_std": summaries["episode_reward"].std().item(),
@@ -173,6 +174,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     metrics = [
         "episode_reward",
         "episode_reward_std",
+        *(f"{team}_episode_reward" for team in teams if len(teams) > 1),
         "collisions",
         "distance",
         "success",

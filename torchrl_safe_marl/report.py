@@ -3,8 +3,9 @@
 Reads the TensorBoard event files of every run under the directory (each run is a
 folder holding ``.hydra/overrides.yaml`` and ``tensorboard/``), groups the runs by
 their overrides without ``seed``, and prints a markdown table of the final
-evaluation metrics (mean ± std over seeds per setting). Learning curves (mean with a
-±1 std band over seeds) are saved as PNG next to the table (``report.md``).
+evaluation metrics (mean ± std over seeds per setting), with each team's reward where
+the runs logged one. Learning curves (mean with a ±1 std band over seeds) are saved
+as PNG next to the table (``report.md``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from torchrl_safe_marl.training.plots import plot_learning_curves
 
-FINAL_METRICS = ("eval/episode_reward", "eval/distance", "eval/collisions")
+FINAL_METRICS = ("eval/episode_reward", "eval/distance", "eval/collisions", "eval/success")
+TEAM_REWARD = "_episode_reward"  # eval/<team>_episode_reward, where the group holds several teams
 IGNORED_OVERRIDES = ("seed", "hydra.", "run_dir", "progress_bar")
 
 
@@ -99,6 +101,12 @@ def summary_table(runs: list[Run], metrics: tuple[str, ...] = FINAL_METRICS) -> 
     return "\n".join(lines)
 
 
+def team_rewards(runs: list[Run]) -> list[str]:
+    """The per-team evaluation rewards that any run logged (chasing: pursuers, evaders)."""
+    tags = {tag for run in runs for tag in run.scalars if tag.startswith("eval/")}
+    return sorted(tag for tag in tags if tag.endswith(TEAM_REWARD))
+
+
 def save_curves(runs: list[Run], metric: str, path: Path) -> Path | None:
     """Learning curves of ``metric`` per setting; ``None`` if no run logged it."""
     curves: dict[str, list] = defaultdict(list)
@@ -124,9 +132,10 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(f"no runs with TensorBoard logs under {args.sweep_dir}")
     out = args.out or args.sweep_dir
     out.mkdir(parents=True, exist_ok=True)
-    table = summary_table(runs)
+    metrics = (*FINAL_METRICS, *team_rewards(runs))
+    table = summary_table(runs, metrics)
     lines = [f"# Sweep {args.sweep_dir}", "", table, ""]
-    for metric in FINAL_METRICS:
+    for metric in metrics:
         path = save_curves(runs, metric, out / f"{metric.replace('/', '_')}.png")
         if path is not None:
             lines.append(f"![{metric}]({path.name})")

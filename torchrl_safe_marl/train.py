@@ -43,7 +43,8 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     run_dir = Path(cfg.run_dir)
     env = builders.build_env(cfg, seed=cfg.seed)
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
-    group = builders.agents_of(env).group
+    agents = builders.agents_of(env)
+    group, teams = agents.group, agents.teams
     actor = builders.build_actor(cfg, env)
     exploration = builders.build_exploration(cfg, env, actor)
     safety = None
@@ -97,7 +98,7 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     schedule = PeriodicEvaluation(
         cfg,
         counters["frames"],
-        lambda: evaluate(eval_env, eval_policy, group, max_steps),
+        lambda: evaluate(eval_env, eval_policy, group, max_steps, teams),
         checkpoint,
         logger,
     )
@@ -121,7 +122,10 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
             if hasattr(exploration, "adapt"):
                 exploration.adapt(buffer.sample())
             collector.update_policy_weights_()
-        episodes = {**mean_of(completed_episodes(batch, group)), **safety_stats(batch, group)}
+        episodes = {
+            **mean_of(completed_episodes(batch, group, teams)),
+            **safety_stats(batch, group),
+        }
         elapsed = time.perf_counter() - start
         log_scalars(logger, "train", {**episodes, **train_stats}, counters["frames"])
         log_scalars(

@@ -99,6 +99,22 @@ class ParticleEnv(EnvBase):
     def n_agents(self) -> int:
         return self.simulator.n_agents
 
+    def teams_of(self, group: str) -> dict[str, slice]:
+        """The scenario's teams among the agents of ``group``, as slices of its agent axis.
+
+        One team with ``group_map="teams"``; with ``"all_in_one"`` the group holds every
+        team of the scenario (chasing: the pursuers, then the evaders).
+        """
+        if group not in self.group_map:
+            raise KeyError(f"no group {group!r}; the env's groups are {list(self.group_map)}")
+        span = range(self.n_agents)[self.group_map[group]]
+        teams = {}
+        for team, agents in self.scenario.groups().items():
+            members = [span.index(agent) for agent in range(self.n_agents)[agents] if agent in span]
+            if members:
+                teams[team] = slice(members[0], members[-1] + 1)
+        return teams
+
     # ---- specs -----------------------------------------------------------------------
     def _make_specs(self) -> None:
         sample = self.simulator.observe()

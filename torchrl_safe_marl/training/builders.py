@@ -54,13 +54,14 @@ EPISODE_SUMS = {
 
 @dataclass
 class Agents:
-    """What the networks need to know of the env's group of agents."""
+    """What the networks and the metrics need to know of the env's group of agents."""
 
     group: str
     n_agents: int
     observation_dim: int
     action_dim: int
     has_position: bool
+    teams: dict[str, slice]
 
 
 def base_env(env: EnvBase) -> ParticleEnv:
@@ -108,6 +109,7 @@ def agents_of(env: EnvBase) -> Agents:
         observation_dim=observation.shape[-1],
         action_dim=action.shape[-1],
         has_position=(group, "position") in env.observation_spec.keys(True),
+        teams=base_env(env).teams_of(group),
     )
 
 

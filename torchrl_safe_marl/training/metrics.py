@@ -8,49 +8,69 @@ over the episode's steps (navigation: Σ over landmarks of the nearest agent's
 distance); **collisions** is the number of (agent, step) pairs in collision, summed
 over the agents of the episode; **success** is the scenario's success flag at the
 episode's last step, averaged over agents; **episodes** is the number of episodes
-the means are over.
+the means are over. Where the group holds several teams (chasing with
+``group_map=all_in_one``), **<team>_episode_reward** is the reward summed over that
+team's agents and steps, since the sum over both teams of a game mixes the pursuers'
+gain with the evaders' loss.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from types import MappingProxyType
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
+NO_TEAMS: Mapping[str, slice] = MappingProxyType({})
+
 
 def episode_summaries(
-    td: TensorDictBase, group: str, done_mask: torch.Tensor
+    td: TensorDictBase, group: str, done_mask: torch.Tensor, teams: Mapping[str, slice] = NO_TEAMS
 ) -> dict[str, torch.Tensor]:
-    """Per-episode measures at the steps ``done_mask`` where episodes end, each ``[E]``."""
+    """Per-episode measures at the steps ``done_mask`` where episodes end, each ``[E]``.
+
+    ``teams`` (team → slice of the group's agent axis) adds each team's episode reward
+    when there are several.
+    """
     nxt = td.get("next")
     steps = nxt.get("step_count")[done_mask].squeeze(-1).float()  # [E]
     reward = nxt.get((group, "episode_reward"))[done_mask]  # [E, N, 1]
     collisions = nxt.get((group, "episode_collisions"))[done_mask]
     distance = nxt.get((group, "episode_distance"))[done_mask]
     success = nxt.get((group, "info", "success"))[done_mask]  # at the episode's last step
-    return {
+    summaries = {
         "episode_reward": reward.sum((-2, -1)),
         "collisions": collisions.sum((-2, -1)),
         "distance": distance.mean((-2, -1)) / steps,
         "success": success.mean((-2, -1)),
         "length": steps,
     }
+    if len(teams) > 1:
+        for team, agents in teams.items():
+            summaries[f"{team}_episode_reward"] = reward[:, agents].sum((-2, -1))
+    return summaries
 
 
-def completed_episodes(batch: TensorDictBase, group: str) -> dict[str, torch.Tensor]:
+def completed_episodes(
+    batch: TensorDictBase, group: str, teams: Mapping[str, slice] = NO_TEAMS
+) -> dict[str, torch.Tensor]:
     """Measures of every episode that ends inside a collected batch."""
     done = batch.get(("next", "done")).squeeze(-1)  # [B, T]
-    return episode_summaries(batch, group, done)
+    return episode_summaries(batch, group, done, teams)
 
 
-def first_episodes(rollout: TensorDictBase, group: str) -> dict[str, torch.Tensor]:
+def first_episodes(
+    rollout: TensorDictBase, group: str, teams: Mapping[str, slice] = NO_TEAMS
+) -> dict[str, torch.Tensor]:
     """Measures of the first episode of every world of a ``[B, T]`` rollout."""
     done = rollout.get(("next", "done")).squeeze(-1)  # [B, T]
     first = done & (done.cumsum(-1) == 1)  # only the first end in each world
     if not first.any(-1).all():
         raise ValueError("the rollout is shorter than an episode: some worlds never finished")
-    return episode_summaries(rollout, group, first)
+    return episode_summaries(rollout, group, first, teams)
 
 
 def safety_stats(batch: TensorDictBase, group: str) -> dict[str, float]:
@@ -94,10 +114,14 @@ def evaluation_rollout(
 
 
 def evaluate(
-    env: EnvBase, policy: TensorDictModuleBase, group: str, max_steps: int
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    group: str,
+    max_steps: int,
+    teams: Mapping[str, slice] = NO_TEAMS,
 ) -> dict[str, float]:
     """Mean measures of one deterministic episode per world."""
-    summaries = first_episodes(evaluation_rollout(env, policy, max_steps), group)
+    summaries = first_episodes(evaluation_rollout(env, policy, max_steps), group, teams)
     stats = mean_of(summaries)
     stats["episode_reward_std"] = summaries["episode_reward"].std().item()
     return stats

@@ -27,7 +27,8 @@ def train_on_policy(cfg: DictConfig) -> dict[str, float]:
     run_dir = Path(cfg.run_dir)
     env = builders.build_env(cfg, seed=cfg.seed)
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
-    group = builders.agents_of(env).group
+    agents = builders.agents_of(env)
+    group, teams = agents.group, agents.teams
     actor = builders.build_stochastic_actor(cfg, env)
     loss = builders.build_reinforce_loss(cfg, env, actor, builders.build_state_value(cfg, env))
     optimizers = builders.build_reinforce_optimizers(cfg, loss)
@@ -58,7 +59,7 @@ def train_on_policy(cfg: DictConfig) -> dict[str, float]:
     schedule = PeriodicEvaluation(
         cfg,
         counters["frames"],
-        lambda: evaluate(eval_env, actor, group, max_steps),
+        lambda: evaluate(eval_env, actor, group, max_steps, teams),
         checkpoint,
         logger,
     )
@@ -72,7 +73,7 @@ def train_on_policy(cfg: DictConfig) -> dict[str, float]:
         train_stats = gradient_step(loss, optimizers, None, batch, cfg.algo.max_grad_norm)
         counters["updates"] += 1
         collector.update_policy_weights_()
-        episodes = mean_of(completed_episodes(batch, group))
+        episodes = mean_of(completed_episodes(batch, group, teams))
         log_scalars(logger, "train", {**episodes, **train_stats}, counters["frames"])
         log_scalars(
             logger,
