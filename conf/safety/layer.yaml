@@ -11,6 +11,7 @@ margin: 0.02             # tighten C_k by this much against the linearization er
 critic_action: proposed  # the action stored and learned by the critic: proposed (ã) | executed (a*, as the
                          # seeds; the policy then leans on the layer, see README "Does it make MADDPG safe?")
 correction_penalty: 0.3  # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)
+                         # (benchmarks/safety.py: 1.0 on navigation, where only agents constrain each other)
 pretrain:                # safety.model=learned only: Dalal step 1, random actions then a fit
                          # of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
   episodes: 8000         # random-action episodes (Dalal et al.: 1000; the transitions near a
