@@ -161,7 +161,7 @@ def test_evaluate_target_actor_loads_the_polyak_averaged_parameters(tmp_path: Pa
     assert same["checkpoint"] == online
 
 
-def test_evaluate_behind_an_added_layer_reads_the_learned_model_or_the_analytic_one(
+def test_evaluate_behind_an_added_layer_or_without_the_runs_own(
     tmp_path: Path,
 ) -> None:
     pretrain = ["safety.pretrain.episodes=40", "safety.pretrain.epochs=2"]
@@ -177,6 +177,10 @@ def test_evaluate_behind_an_added_layer_reads_the_learned_model_or_the_analytic_
         assert behind["collisions"] < alone["collisions"], layer
     with pytest.raises(SystemExit, match="layer='nowhere.pt'"):
         evaluate.main([*options, "layer=nowhere.pt"])
+    safe_options = [f"checkpoint={safe_run}", *options[1:]]
+    own_layer = evaluate.main(safe_options)["checkpoint"]
+    without = evaluate.main([*safe_options, "layer=off"])["checkpoint"]
+    assert without["collisions"] > own_layer["collisions"]
 
 
 def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:

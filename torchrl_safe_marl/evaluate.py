@@ -12,7 +12,8 @@ target actor μ', θ' ← (1 − τ)θ' + τθ: an average over the last ~1/τ u
 evaluation varies less from one checkpoint to the next), ``layer`` (evaluate behind the
 safety layer of ``conf/safety/layer.yaml``, whatever the run trained with: ``analytic``
 for the env's own constraint jacobian, or the path of a saved learned model, a run's
-``constraint_model.pt``; it answers "would the layer alone have made this policy safe?").
+``constraint_model.pt``; it answers "would the layer alone have made this policy safe?";
+or ``off``, without the layer the run trained behind: what has its policy itself learned?).
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ def parse_options(argv: list[str]) -> DictConfig:
     options = OmegaConf.merge(DEFAULTS, options)
     if options.checkpoint is None:
         raise SystemExit("give the checkpoint to evaluate: checkpoint=PATH")
+    if options.layer is False:  # YAML reads ``layer=off`` as false
+        options.layer = "off"
     if options.actor not in ACTORS:
         raise SystemExit(f"actor={options.actor!r}: choose one of {list(ACTORS)}")
     return options
@@ -71,7 +74,9 @@ def added_layer(cfg: DictConfig, env: EnvBase, layer: str) -> SafetyLayer:
     elif Path(layer).is_file():
         safety.model, safety.pretrain.load = "learned", layer
     else:
-        raise SystemExit(f"layer={layer!r}: give 'analytic' or the path of a constraint_model.pt")
+        raise SystemExit(
+            f"layer={layer!r}: give 'analytic', 'off' or the path of a constraint_model.pt"
+        )
     return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
 
 
@@ -149,7 +154,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         builders.build_policy(actor, exploration, safety).load_state_dict(state["policy"])
     if options.actor == "target":
         actor.load_state_dict(target_actor_state(state, cfg.algo.name))
-    if options.layer is not None:
+    if options.layer == "off":
+        safety = None
+    elif options.layer is not None:
         safety = added_layer(cfg, env, str(options.layer))
     max_steps = cfg.env.max_steps
 
