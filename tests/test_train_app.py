@@ -183,6 +183,21 @@ def test_evaluate_behind_an_added_layer_or_without_the_runs_own(
     assert without["collisions"] > own_layer["collisions"]
 
 
+def test_a_random_team_replaces_only_that_teams_actions() -> None:
+    cfg = compose_config(["env=tag_3v1", "env.num_envs=6"])
+    env = builders.build_env(cfg, seed=0)
+    teams = builders.agents_of(env).teams
+
+    def still(td):
+        return td.set(("agents", "action"), torch.zeros(6, 4, 2))
+
+    torch.manual_seed(0)
+    td = evaluate.with_random_team(still, env, "agents", teams["pursuers"])(env.reset())
+    action = td["agents", "action"]
+    assert (action[:, 3:] == 0).all()
+    assert (action[:, :3] != 0).all() and action[:, :3].abs().max() <= 1
+
+
 def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="actor='best'"):
         evaluate.main([f"checkpoint={tmp_path}", "actor=best"])

@@ -1,8 +1,9 @@
 """Evaluate a checkpoint: ``python -m torchrl_safe_marl.evaluate checkpoint=PATH``.
 
 Runs ``episodes`` deterministic episodes (one per parallel world), prints a table of
-the metrics beside a uniformly random policy (and, on ``navigation``, the scripted
-reference controller), and saves trajectory plots (PNG) and optionally a GIF.
+the metrics beside a uniformly random policy (on ``navigation``, the scripted
+reference controller; in games, each trained team against a random opponent), and
+saves trajectory plots (PNG) and optionally a GIF.
 
 Options (``key=value``): ``checkpoint`` (a checkpoint file or run directory),
 ``episodes`` (100), ``plots`` (trajectory plots to save, 4), ``gif`` (false),
@@ -19,6 +20,7 @@ or ``off``, without the layer the run trained behind: what has its policy itself
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +49,7 @@ DEFAULTS = {
 }
 SAFETY_LAYER_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "safety" / "layer.yaml"
 ACTORS = ("online", "target")
+Policy = Callable[[TensorDictBase], TensorDictBase]
 TARGET_ACTOR_PREFIX = "target_actor_network_params."
 
 
@@ -98,6 +101,24 @@ def random_policy(env: EnvBase):
 
     def act(td: TensorDictBase) -> TensorDictBase:
         return td.update(spec.rand())
+
+    return act
+
+
+def with_random_team(policy: Policy, env: EnvBase, group: str, team: slice) -> Policy:
+    """``policy`` with one team's actions drawn uniformly at random instead.
+
+    In a game trained by self-play both teams improve together, and their rewards
+    against each other say little of either; against a random opponent each trained
+    team shows what it learned.
+    """
+    spec = env.full_action_spec[group, "action"]
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        td = policy(td)
+        action = td.get((group, "action")).clone()
+        action[..., team, :] = spec.rand()[..., team, :]
+        return td.set((group, "action"), action)
 
     return act
 
@@ -164,6 +185,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "checkpoint": builders.build_eval_policy(actor, safety),
         "random": random_policy(env),
     }
+    if len(teams) > 1:
+        for team, agents in teams.items():
+            policies[f"checkpoint, random {team}"] = with_random_team(
+                policies["checkpoint"], env, group, agents
+            )
     if cfg.env.scenario == "navigation":
         policies["scripted"] = NavigationController(
             cfg.env.get("n_landmarks") or cfg.env.n_agents, group=group
