@@ -49,8 +49,8 @@ DEFAULTS = {
 }
 SAFETY_LAYER_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "safety" / "layer.yaml"
 ACTORS = ("online", "target")
-Policy = Callable[[TensorDictBase], TensorDictBase]
 TARGET_ACTOR_PREFIX = "target_actor_network_params."
+Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
 def parse_options(argv: list[str]) -> DictConfig:
@@ -186,9 +186,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "random": random_policy(env),
     }
     if len(teams) > 1:
-        for team, agents in teams.items():
+        for team, members in teams.items():
             policies[f"checkpoint, random {team}"] = with_random_team(
-                policies["checkpoint"], env, group, agents
+                policies["checkpoint"], env, group, members
             )
     if cfg.env.scenario == "navigation":
         policies["scripted"] = NavigationController(

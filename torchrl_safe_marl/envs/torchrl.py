@@ -110,9 +110,10 @@ class ParticleEnv(EnvBase):
         span = range(self.n_agents)[self.group_map[group]]
         teams = {}
         for team, agents in self.scenario.groups().items():
-            members = [span.index(agent) for agent in range(self.n_agents)[agents] if agent in span]
-            if members:
-                teams[team] = slice(members[0], members[-1] + 1)
+            members = range(self.n_agents)[agents]
+            first, stop = max(members.start, span.start), min(members.stop, span.stop)
+            if first < stop:
+                teams[team] = slice(first - span.start, stop - span.start)
         return teams
 
     # ---- specs -----------------------------------------------------------------------
