@@ -25,9 +25,10 @@ the keys ``builders.replay_keys`` names, as ``train.py`` does) →
 networks (ReLU MLPs of ``algo.num_cells`` / ``critic.num_cells``), γ, τ, learning
 rates, gradient clipping, exploration σ schedule (all from ``conf/``) and random
 warm-up frames (none by default: training starts once the buffer holds a minibatch,
-as in the tutorial); the reference follows the tutorial in its update (one backward and clipping per loss) and its loss
-(``DDPGLoss`` with ``delay_value=True`` and no target actor; every agent's action
-recomputed by the current actors in the actor loss).
+as in the tutorial); the reference follows the tutorial in its update (one backward
+and clipping per loss) and its loss (``DDPGLoss`` with ``delay_value=True`` and no
+target actor; every agent's action recomputed by the current actors in the actor
+loss).
 
 Measured for each loop, as medians over its rounds: collection frames/s (time
 inside the collector only, rounds collected by the policy), gradient updates/s

@@ -185,11 +185,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "checkpoint": builders.build_eval_policy(actor, safety),
         "random": random_policy(env),
     }
-    if len(teams) > 1:
-        for team, members in teams.items():
-            policies[f"checkpoint, random {team}"] = with_random_team(
-                policies["checkpoint"], env, group, members
-            )
+    for team, members in teams.items():
+        policies[f"checkpoint, random {team}"] = with_random_team(
+            policies["checkpoint"], env, group, members
+        )
     if cfg.env.scenario == "navigation":
         policies["scripted"] = NavigationController(
             cfg.env.get("n_landmarks") or cfg.env.n_agents, group=group
@@ -207,7 +206,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     metrics = [
         "episode_reward",
         "episode_reward_std",
-        *(f"{team}_episode_reward" for team in teams if len(teams) > 1),
+        *(f"{team}_episode_reward" for team in teams),
         "collisions",
         "distance",
         "success",

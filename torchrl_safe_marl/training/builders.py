@@ -61,7 +61,7 @@ class Agents:
     observation_dim: int
     action_dim: int
     has_position: bool
-    teams: dict[str, slice]
+    teams: dict[str, slice]  # the scenario's teams in the group where it holds several, else {}
 
 
 def base_env(env: EnvBase) -> ParticleEnv:
@@ -103,13 +103,14 @@ def agents_of(env: EnvBase) -> Agents:
     group = groups[0]
     observation = env.observation_spec[group, "observation"]
     action = env.full_action_spec[group, "action"]
+    teams = base_env(env).teams_of(group)
     return Agents(
         group=group,
         n_agents=observation.shape[-2],
         observation_dim=observation.shape[-1],
         action_dim=action.shape[-1],
         has_position=(group, "position") in env.observation_spec.keys(True),
-        teams=base_env(env).teams_of(group),
+        teams=teams if len(teams) > 1 else {},
     )
 
 

@@ -32,8 +32,8 @@ def episode_summaries(
 ) -> dict[str, torch.Tensor]:
     """Per-episode measures at the steps ``done_mask`` where episodes end, each ``[E]``.
 
-    ``teams`` (team → slice of the group's agent axis) adds each team's episode reward
-    when there are several.
+    ``teams`` (team → slice of the group's agent axis, e.g. ``Agents.teams``) adds each
+    team's episode reward.
     """
     nxt = td.get("next")
     steps = nxt.get("step_count")[done_mask].squeeze(-1).float()  # [E]
@@ -48,9 +48,8 @@ def episode_summaries(
         "success": success.mean((-2, -1)),
         "length": steps,
     }
-    if len(teams) > 1:
-        for team, agents in teams.items():
-            summaries[f"{team}_episode_reward"] = reward[:, agents].sum((-2, -1))
+    for team, agents in teams.items():
+        summaries[f"{team}_episode_reward"] = reward[:, agents].sum((-2, -1))
     return summaries
 
 
