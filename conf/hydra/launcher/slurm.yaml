@@ -4,7 +4,7 @@ defaults:
   - submitit_slurm
 
 timeout_min: 120          # wall-clock limit of one run
-cpus_per_task: 2          # the env and the update each take one core
+cpus_per_task: 2          # the two intra-op threads of the update (torch_threads=2, the default)
 tasks_per_node: 1
 mem_gb: 8
 nodes: 1
