@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from app_config import CONF, compose_config
 
 from torchrl_safe_marl import evaluate, report
@@ -212,6 +213,30 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
     table = report.main([str(tmp_path)])
     assert "| default | 2 |" in table  # the override shared by every run names no setting
     assert (tmp_path / "eval_episode_reward.png").is_file()
+
+
+def _logged_run(run_dir: Path, overrides: list[str], rewards: list[float]) -> None:
+    """A run directory as a sweep leaves it: overrides and an eval reward curve."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(run_dir / "tensorboard")) as writer:
+        for step, reward in enumerate(rewards):
+            writer.add_scalar("eval/episode_reward", reward, step)
+    (run_dir / ".hydra").mkdir(parents=True)
+    (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+
+
+def test_report_reads_several_sweeps_as_one_study(tmp_path: Path) -> None:
+    first, later = tmp_path / "first", tmp_path / "later"
+    for seed, final in ((0, -3.0), (1, -5.0)):
+        _logged_run(first / str(seed), ["buffer.batch_size=1250", f"seed={seed}"], [-9.0, final])
+    _logged_run(later / "0", ["buffer.batch_size=25600", "seed=0"], [-9.0, -1.0])
+    table = report.main([str(first), str(later), str(first)])  # a directory named twice counts once
+    assert "| buffer.batch_size=1250 | 2 | -4.00 ± 1.00 |" in table
+    assert "| buffer.batch_size=25600 | 1 | -1.00 ± 0.00 |" in table
+    assert (first / "report.md").is_file()
+    with pytest.raises(SystemExit, match="no such directory: .*absent"):
+        report.main([str(first), str(tmp_path / "absent")])
 
 
 def test_safety_layer_run_logs_interventions_and_corrections(tmp_path: Path) -> None:

@@ -1,8 +1,9 @@
-"""Summarise a sweep: ``python -m torchrl_safe_marl.report <multirun dir>``.
+"""Summarise a sweep: ``python -m torchrl_safe_marl.report <multirun dir> [<multirun dir> ...]``.
 
-Reads the TensorBoard event files of every run under the directory (each run is a
-folder holding ``.hydra/overrides.yaml`` and ``tensorboard/``), groups the runs by
-their overrides without ``seed``, and prints a markdown table of the final
+Reads the TensorBoard event files of every run under the directories (each run is a
+folder holding ``.hydra/overrides.yaml`` and ``tensorboard/``; several directories
+read back as one study, e.g. a setting swept later beside the first sweep's), groups
+the runs by their overrides without ``seed``, and prints a markdown table of the final
 evaluation metrics (mean ± std over seeds per setting), with each team's reward where
 the runs logged one. Learning curves (mean with a ±1 std band over seeds) are saved
 as PNG next to the table (``report.md``).
@@ -65,17 +66,22 @@ def describe(overrides: list[str]) -> tuple[set[str], int | None]:
     return kept, seed
 
 
-def find_runs(sweep_dir: Path) -> list[Run]:
-    """Runs under ``sweep_dir`` that have TensorBoard logs.
+def find_runs(*sweep_dirs: Path) -> list[Run]:
+    """Runs under the ``sweep_dirs`` that have TensorBoard logs, each run once.
 
     A run's setting is named by the overrides in which it differs from the other
-    runs of the sweep (those shared by every run say nothing about the setting).
+    runs found (those shared by every run say nothing about the setting).
     """
-    found = []
-    for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
-        run_dir = overrides_file.parent.parent
-        if (run_dir / "tensorboard").is_dir():
-            found.append((run_dir, *describe(yaml.safe_load(overrides_file.read_text()) or [])))
+    run_dirs = {
+        overrides_file.parent.parent.resolve(): overrides_file
+        for sweep_dir in sweep_dirs
+        for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml"))
+    }
+    found = [
+        (run_dir, *describe(yaml.safe_load(overrides_file.read_text()) or []))
+        for run_dir, overrides_file in run_dirs.items()
+        if (run_dir / "tensorboard").is_dir()
+    ]
     if not found:
         return []
     shared = set.intersection(*(overrides for _, overrides, _ in found))
@@ -122,19 +128,29 @@ def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(
         description="Summarise a Hydra multirun of torchrl_safe_marl.train"
     )
-    parser.add_argument("sweep_dir", type=Path, help="the multirun directory")
-    parser.add_argument("--out", type=Path, default=None, help="where to write report.md and plots")
+    parser.add_argument(
+        "sweep_dirs",
+        type=Path,
+        nargs="+",
+        metavar="sweep_dir",
+        help="the multirun directory, or several that read back as one study",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="where to write report.md and plots (the first dir)"
+    )
     args = parser.parse_args(argv)
-    if not args.sweep_dir.is_dir():
-        raise SystemExit(f"no such directory: {args.sweep_dir}")
-    runs = find_runs(args.sweep_dir)
+    missing = [str(path) for path in args.sweep_dirs if not path.is_dir()]
+    if missing:
+        raise SystemExit(f"no such directory: {', '.join(missing)}")
+    sweeps = ", ".join(str(path) for path in args.sweep_dirs)
+    runs = find_runs(*args.sweep_dirs)
     if not runs:
-        raise SystemExit(f"no runs with TensorBoard logs under {args.sweep_dir}")
-    out = args.out or args.sweep_dir
+        raise SystemExit(f"no runs with TensorBoard logs under {sweeps}")
+    out = args.out or args.sweep_dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     metrics = (*FINAL_METRICS, *team_rewards(runs))
     table = summary_table(runs, metrics)
-    lines = [f"# Sweep {args.sweep_dir}", "", table, ""]
+    lines = [f"# Sweep {sweeps}", "", table, ""]
     for metric in metrics:
         path = save_curves(runs, metric, out / f"{metric.replace('/', '_')}.png")
         if path is not None:
