@@ -87,6 +87,25 @@ def test_make_exploration_unknown_kind_lists_known_kinds(actor, spec):
         make_exploration("epsilon", actor, spec)
 
 
+@pytest.mark.parametrize(
+    ("kind", "params", "message"),
+    [
+        ("gaussian", {"sigma_init": -0.1}, "sigma_init and sigma_end must be at least 0"),
+        ("gaussian", {"annealing_num_steps": 0}, "annealing_num_steps must be positive, got 0"),
+        ("ou", {"theta": -1.0}, "theta must be positive .* got -1.0"),
+        ("ou", {"dt": 0.0}, "dt must be positive"),
+        ("ou", {"eps_end": -0.5}, "eps_init and eps_end must be at least 0"),
+        ("ou", {"annealing_num_steps": 0}, "annealing_num_steps must be positive"),
+        ("param_noise", {"adoption_coefficient": 1.0}, "adoption_coefficient must exceed 1"),
+        ("param_noise", {"initial_stddev": 0.0}, "initial_stddev must be positive"),
+        ("param_noise", {"resample_interval": 0}, "resample_interval must be None or at least 1"),
+    ],
+)
+def test_unusable_noise_parameter_is_rejected_naming_it(kind, params, message, actor, spec):
+    with pytest.raises(ValueError, match=message):
+        make_exploration(kind, actor, spec, **params)
+
+
 def test_gaussian_sigma_anneals_linearly_with_frames(actor, spec):
     noise = make_exploration(
         "gaussian", actor, spec, sigma_init=0.5, sigma_end=0.1, annealing_num_steps=100

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -71,6 +73,11 @@ def test_every_env_config_builds_its_env(option: str) -> None:
         (["collector.kind=async"], "collector.kind='async'"),
         (["collector=multi_sync", "collector.num_workers=3"], "collector.num_workers=3"),
         (["collector=multi_sync", "collector.num_workers=0"], "collector.num_workers"),
+        (["exploration=ou", "exploration.theta=-1"], "exploration: theta must be positive"),
+        (["+exploration.scale=2"], "exploration: .*unexpected keyword argument 'scale'"),
+        (["safety=layer", "safety.solver=newton"], "safety: unknown solver 'newton'"),
+        (["safety=layer", "safety.model=exact"], "safety.model='exact' is unknown"),
+        (["env.n_agents=0"], "env: n_agents must be at least 1, got 0"),
     ],
 )
 def test_bad_config_fails_early_naming_the_key(
@@ -202,6 +209,15 @@ def test_a_random_team_replaces_only_that_teams_actions() -> None:
 def test_evaluate_rejects_an_unknown_actor_naming_it(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="actor='best'"):
         evaluate.main([f"checkpoint={tmp_path}", "actor=best"])
+
+
+def test_command_line_config_error_is_one_line_naming_the_key(tmp_path: Path) -> None:
+    command = [sys.executable, "-m", "torchrl_safe_marl.train", "critic=knn", "critic.k=5"]
+    command.append(f"hydra.run.dir={tmp_path}")
+    result = subprocess.run(command, capture_output=True, text=True, cwd=CONF.parent, check=False)
+    assert result.returncode == 1
+    assert "config error: critic.k=5 must satisfy 1 <= k < env.n_agents=3" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ checkpoints to ``<run_dir>/checkpoints``.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_safe_marl.training.config import ON_POLICY_ALGOS, validate
+from torchrl_safe_marl.training.config import ON_POLICY_ALGOS, ConfigError, validate
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
 from torchrl_safe_marl.training.on_policy import train_on_policy
@@ -146,8 +147,17 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    """Hydra app; returns the final evaluation reward (for sweepers)."""
-    return train(cfg)["episode_reward"]
+    """Hydra app; returns the final evaluation reward (for sweepers).
+
+    A config value that cannot be used ends the run with its message, which names the
+    key, and no stack trace (``HYDRA_FULL_ERROR=1`` shows it, as for Hydra's own errors).
+    """
+    try:
+        return train(cfg)["episode_reward"]
+    except ConfigError as error:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        raise SystemExit(f"config error: {error}") from None
 
 
 if __name__ == "__main__":

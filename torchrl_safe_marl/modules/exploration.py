@@ -55,6 +55,12 @@ def _exploring() -> bool:
     return exploration_type() in (ExplorationType.RANDOM, None)
 
 
+def _require(valid: bool, message: str) -> None:
+    """Raise ``ValueError(message)`` unless ``valid``: a parameter no noise process can use."""
+    if not valid:
+        raise ValueError(message)
+
+
 def _anneal_(value: torch.Tensor, init: torch.Tensor, end: torch.Tensor, num_steps: int, frames):
     """``frames`` linear annealing steps from ``init`` towards ``end`` at once, in place."""
     value.copy_(torch.maximum(end, value - frames * (init - end) / num_steps))
@@ -102,10 +108,19 @@ class GaussianNoise(AdditiveGaussianModule):
         action_key: NestedKey = ("agents", "action"),
         device: torch.device | None = None,
     ) -> None:
+        sigma_end = sigma_init if sigma_end is None else sigma_end
+        _require(
+            sigma_init >= 0 and sigma_end >= 0,
+            f"sigma_init and sigma_end must be at least 0, got {sigma_init} and {sigma_end}",
+        )
+        _require(
+            annealing_num_steps > 0,
+            f"annealing_num_steps must be positive, got {annealing_num_steps}",
+        )
         super().__init__(
             spec,
             sigma_init=float(sigma_init),
-            sigma_end=float(sigma_init if sigma_end is None else sigma_end),
+            sigma_end=float(sigma_end),
             annealing_num_steps=annealing_num_steps,
             action_key=action_key,
             device=device,
@@ -203,10 +218,22 @@ class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
         is_init_key: NestedKey = "is_init",
         device: torch.device | None = None,
     ) -> None:
+        eps_end = eps_init if eps_end is None else eps_end
+        _require(theta > 0, f"theta must be positive (θ ≤ 0 never reverts to mu), got {theta}")
+        _require(sigma >= 0, f"sigma must be at least 0, got {sigma}")
+        _require(dt > 0, f"dt must be positive, got {dt}")
+        _require(
+            eps_init >= 0 and eps_end >= 0,
+            f"eps_init and eps_end must be at least 0, got {eps_init} and {eps_end}",
+        )
+        _require(
+            annealing_num_steps > 0,
+            f"annealing_num_steps must be positive, got {annealing_num_steps}",
+        )
         super().__init__(
             spec,
             eps_init=eps_init,
-            eps_end=eps_init if eps_end is None else eps_end,
+            eps_end=eps_end,
             annealing_num_steps=annealing_num_steps,
             theta=theta,
             mu=mu,
@@ -228,11 +255,6 @@ class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
         Args:
             frames (int): number of frames since the last call. Defaults to ``1``.
         """
-        if self.annealing_num_steps <= 0:
-            raise ValueError(
-                f"{type(self).__name__}.step() needs annealing_num_steps > 0, "
-                f"got {self.annealing_num_steps}."
-            )
         _anneal_(self.eps, self.eps_init, self.eps_end, self.annealing_num_steps, frames)
 
 
@@ -311,6 +333,20 @@ class AdaptiveParamNoise(TensorDictModuleBase):
         action_key: NestedKey = ("agents", "action"),
         is_init_key: NestedKey | None = "is_init",
     ) -> None:
+        _require(initial_stddev > 0, f"initial_stddev must be positive, got {initial_stddev}")
+        _require(
+            desired_action_stddev > 0,
+            f"desired_action_stddev must be positive, got {desired_action_stddev}",
+        )
+        _require(
+            adoption_coefficient > 1,
+            f"adoption_coefficient must exceed 1 (σ is multiplied or divided by it), "
+            f"got {adoption_coefficient}",
+        )
+        _require(
+            resample_interval is None or resample_interval >= 1,
+            f"resample_interval must be None or at least 1, got {resample_interval}",
+        )
         super().__init__()
         self.__dict__["_actor"] = actor
         self.action_key = action_key

@@ -42,7 +42,7 @@ from torchrl_safe_marl.modules import (
 from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
 from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
 from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
-from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError
+from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError, config_section
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
@@ -79,7 +79,8 @@ def build_env(cfg: DictConfig, seed: int, num_envs: int | None = None) -> Transf
     overrides = {"seed": seed, "device": cfg.device}
     if num_envs is not None:
         overrides["num_envs"] = num_envs
-    env = make_env(OmegaConf.to_container(cfg.env, resolve=True), **overrides)
+    with config_section("env"):
+        env = make_env(OmegaConf.to_container(cfg.env, resolve=True), **overrides)
     group = agents_of(env).group
     sources = [(group, *((key,) if isinstance(key, str) else key)) for key in EPISODE_SUMS]
     totals = [(group, total) for total in EPISODE_SUMS.values()]
@@ -117,31 +118,33 @@ def agents_of(env: EnvBase) -> Agents:
 def build_actor(cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
     """Deterministic actors μ_i(o_i) (layer-norm ones for parameter noise)."""
     agents = agents_of(env)
-    return make_actor(
-        agents.observation_dim,
-        agents.action_dim,
-        agents.n_agents,
-        group=agents.group,
-        share_params=cfg.algo.share_params,
-        num_cells=list(cfg.algo.num_cells),
-        layer_norm=cfg.exploration.kind == "param_noise",
-        action_spec=env.full_action_spec[agents.group, "action"],
-        write_preactivation=cfg.algo.policy_reg_coef > 0,
-        device=cfg.device,
-    )
+    with config_section("algo"):
+        return make_actor(
+            agents.observation_dim,
+            agents.action_dim,
+            agents.n_agents,
+            group=agents.group,
+            share_params=cfg.algo.share_params,
+            num_cells=list(cfg.algo.num_cells),
+            layer_norm=cfg.exploration.kind == "param_noise",
+            action_spec=env.full_action_spec[agents.group, "action"],
+            write_preactivation=cfg.algo.policy_reg_coef > 0,
+            device=cfg.device,
+        )
 
 
 def build_exploration(cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase):
     """The exploration module of ``cfg.exploration``, placed after the actor."""
     agents = agents_of(env)
     params = {key: value for key, value in cfg.exploration.items() if key != "kind"}
-    return make_exploration(
-        cfg.exploration.kind,
-        actor,
-        env.full_action_spec[agents.group, "action"],
-        action_key=(agents.group, "action"),
-        **params,
-    )
+    with config_section("exploration"):
+        return make_exploration(
+            cfg.exploration.kind,
+            actor,
+            env.full_action_spec[agents.group, "action"],
+            action_key=(agents.group, "action"),
+            **params,
+        )
 
 
 SAFETY_MODELS = ("analytic", "learned")
@@ -159,12 +162,12 @@ def build_constraint_model(
     """
     agents = agents_of(env)
     if cfg.safety.model not in SAFETY_MODELS:
-        raise ValueError(
+        raise ConfigError(
             f"safety.model={cfg.safety.model!r} is unknown; known: {list(SAFETY_MODELS)}"
         )
     if cfg.safety.model == "analytic":
         if (agents.group, "constraint_jacobian") not in env.observation_spec.keys(True):
-            raise ValueError(
+            raise ConfigError(
                 f"safety.model=analytic needs the env's constraint_jacobian; scenario "
                 f"{cfg.env.scenario!r} has none (its actions act nonlinearly): use safety.model=learned"
             )
@@ -203,16 +206,17 @@ def build_safety(
     agents = agents_of(env)
     if model is None:
         model, _ = build_constraint_model(cfg, env, fit=False)
-    return SafetyLayer(
-        model,
-        group=agents.group,
-        solver=cfg.safety.solver,
-        soft=cfg.safety.soft,
-        rho=cfg.safety.rho,
-        thresholds=cfg.safety.thresholds,
-        margin=cfg.safety.margin,
-        action_spec=env.full_action_spec[agents.group, "action"],
-    )
+    with config_section("safety"):
+        return SafetyLayer(
+            model,
+            group=agents.group,
+            solver=cfg.safety.solver,
+            soft=cfg.safety.soft,
+            rho=cfg.safety.rho,
+            thresholds=cfg.safety.thresholds,
+            margin=cfg.safety.margin,
+            action_spec=env.full_action_spec[agents.group, "action"],
+        )
 
 
 def build_policy(
@@ -236,15 +240,16 @@ def build_critic(cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
     agents = agents_of(env)
     params = {key: value for key, value in cfg.critic.items() if key != "kind"}
     params["num_cells"] = list(params["num_cells"])
-    return make_critic(
-        cfg.critic.kind,
-        agents.observation_dim,
-        agents.action_dim,
-        agents.n_agents,
-        group=agents.group,
-        device=cfg.device,
-        **params,
-    )
+    with config_section("critic"):
+        return make_critic(
+            cfg.critic.kind,
+            agents.observation_dim,
+            agents.action_dim,
+            agents.n_agents,
+            group=agents.group,
+            device=cfg.device,
+            **params,
+        )
 
 
 def build_loss(

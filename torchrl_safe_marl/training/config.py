@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import inspect
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from omegaconf import DictConfig
 
@@ -22,6 +24,21 @@ CRITIC_PROVIDED = ("n_agent_inputs", "n_agent_actions", "n_agents", "group", "de
 
 class ConfigError(ValueError):
     """A config value that cannot be used; the message names the key."""
+
+
+@contextmanager
+def config_section(section: str) -> Iterator[None]:
+    """Re-raise what a constructor rejects in ``cfg.<section>`` as a :class:`ConfigError`.
+
+    The checks of each value live with the class that takes it (``theta`` of the OU
+    noise, ``solver`` of the safety layer); this names the config group they came from.
+    """
+    try:
+        yield
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{section}: {error}") from error
 
 
 def _positive(cfg: DictConfig, key: str) -> None:
