@@ -507,7 +507,8 @@ def make_exploration(
         **kwargs: passed to the module.
 
     Raises:
-        ValueError: for an unknown ``kind``.
+        ValueError: for an unknown ``kind``, or a parameter no noise process can use
+            (a negative σ, OU's ``theta <= 0``, annealing over no frames, ...).
 
     Examples:
         >>> from tensordict.nn import TensorDictSequential
