@@ -278,7 +278,8 @@ def test_param_noise_adapt_shrinks_sigma_when_actions_are_too_far(actor):
 
 
 def test_param_noise_adapt_measures_root_mean_square_action_distance(actor):
-    noise = AdaptiveParamNoise(actor, initial_stddev=0.0)
+    noise = AdaptiveParamNoise(actor)
+    noise.sigma.zero_()  # σ = 0: the perturbed actor is the clean one
     assert noise.adapt(_observations(n_envs=16)).item() == 0.0
     assert noise.last_distance.item() == 0.0
 
