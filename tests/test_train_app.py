@@ -10,6 +10,7 @@ import pytest
 import torch
 import yaml
 from app_config import CONF, compose_config
+from torch.utils.tensorboard import SummaryWriter
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.train import train
@@ -233,8 +234,6 @@ def test_report_reads_back_runs_of_a_sweep(tmp_path: Path) -> None:
 
 def _logged_run(run_dir: Path, overrides: list[str], rewards: list[float]) -> None:
     """A run directory as a sweep leaves it: overrides and an eval reward curve."""
-    from torch.utils.tensorboard import SummaryWriter
-
     with SummaryWriter(str(run_dir / "tensorboard")) as writer:
         for step, reward in enumerate(rewards):
             writer.add_scalar("eval/episode_reward", reward, step)
