@@ -67,7 +67,7 @@ def test_constraint_jacobian_predicts_next_constraint() -> None:
     c(s) + damping · jacobianᵀa for a move away (the path's start moves, not its end),
     up to the curvature of the distance."""
     torch.manual_seed(0)
-    env = ParticleEnv("navigation", num_envs=128, n_agents=2, seed=1, n_agent_neighbors=1)
+    env = ParticleEnv("navigation", num_envs=128, n_agents=2, seed=1, n_constraint_agents=1)
     td = env.reset()
     action = torch.zeros(128, 2, 2)
     action[:, 0] = env.full_action_spec["agents", "action"].rand()[:, 0] * 0.2  # small move

@@ -131,7 +131,7 @@ def test_constraints_are_negated_coasting_path_clearance(name: str) -> None:
     np.testing.assert_allclose(
         constraints.value[..., 0][has_mate], -agent_clearance[has_mate], atol=1e-9
     )
-    column = scenario.n_agent_neighbors
+    column = scenario.n_constraint_agents
     obstacle_clearance = path_clearance(world, agents, scenario.obstacle_idx).min(axis=-1)
     np.testing.assert_allclose(constraints.value[..., column], -obstacle_clearance, atol=1e-9)
     assert ((constraints.value[..., 0] <= 0) == (agent_clearance >= 0))[has_mate].all()
@@ -146,7 +146,7 @@ def test_constraint_sees_an_agent_sliding_past_an_obstacle() -> None:
     world.pos[0, scenario.obstacle_idx[0]] = (0.0, 0.0)
     world.state_changed()
     constraints = scenario.constraints(world)
-    column = scenario.n_agent_neighbors
+    column = scenario.n_constraint_agents
     # the path passes 0.1 from the obstacle's centre: 0.15 + 0.2 − 0.1 = 0.25 into it
     np.testing.assert_allclose(constraints.value[0, 0, column], 0.25, atol=1e-12)
     # and only pushing the stopping point sideways (+y, away from the centre) helps
@@ -205,9 +205,9 @@ def test_force_gain_gives_the_jacobian_of_the_full_force_jacobian(name: str) -> 
     scenario.reset_world(world, np.arange(4), np.random.default_rng(0))
     random_steps(scenario, world, 5)
     options = {
-        "n_agent_neighbors": scenario.n_agent_neighbors,
+        "n_constraint_agents": scenario.n_constraint_agents,
         "obstacle_idx": getattr(scenario, "obstacle_idx", None),
-        "n_obstacle_neighbors": getattr(scenario, "n_obstacle_neighbors", 0),
+        "n_constraint_obstacles": getattr(scenario, "n_constraint_obstacles", 0),
         "boundary": getattr(scenario, "boundary", None),
     }
     by_gain = collision_constraints(world, scenario.force_gain(world), **options)
@@ -220,7 +220,7 @@ def test_force_gain_gives_the_jacobian_of_the_full_force_jacobian(name: str) -> 
 def test_constraint_count_is_fixed_by_parameters(name: str) -> None:
     scenario, world = build(name)
     walls = {"formation": 2 * 2, "uav": 1, "unicycle": 2 * 2}.get(name, 0)
-    expected = scenario.n_agent_neighbors + scenario.n_obstacle_neighbors + walls
+    expected = scenario.n_constraint_agents + scenario.n_constraint_obstacles + walls
     assert scenario.constraints(world).value.shape == (4, scenario.n_agents, expected)
 
 
@@ -278,10 +278,10 @@ def test_navigation_starts_overlapping_like_mpe2_unless_spawn_apart() -> None:
     assert (scenario.info(apart)["collisions"] == 0).all()
 
 
-NEIGHBOUR_PARAMETERS = [("navigation", "n_agent_neighbors")] + [
+NEIGHBOUR_PARAMETERS = [("navigation", "n_constraint_agents")] + [
     (name, parameter)
     for name in NAMES
-    for parameter in ("n_agent_neighbors", "n_obstacle_neighbors")
+    for parameter in ("n_constraint_agents", "n_constraint_obstacles")
 ]
 
 
@@ -469,7 +469,7 @@ def test_tag_evader_is_penalised_for_leaving_the_arena() -> None:
 def test_tag_constrains_team_mates_only_and_pads_small_teams() -> None:
     scenario, world = build("tag", n_pursuers=3, n_evaders=1, n_obstacles=0)
     constraints = scenario.constraints(world)
-    partners = constraints.partner[:, :3, : scenario.n_agent_neighbors]
+    partners = constraints.partner[:, :3, : scenario.n_constraint_agents]
     assert ((partners >= 0) & (partners < 3)).all()  # pursuers: pursuers only
     np.testing.assert_array_equal(constraints.value[:, 3], ABSENT_VALUE)  # the lone evader
     np.testing.assert_array_equal(constraints.jacobian[:, 3], 0.0)

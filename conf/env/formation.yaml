@@ -14,7 +14,7 @@ shape_size: 0.5            # scale of the random target shape
 edge_prob: 0.5             # probability of each extra edge beyond a spanning tree
 agent_penalty: 1.0         # C_a: cost per agent contact
 obstacle_penalty: 1.0      # C_o: cost per obstacle contact
-n_agent_neighbors: 2
-n_obstacle_neighbors: 0
+n_constraint_agents: 2
+n_constraint_obstacles: 0
 constraint_margin: 0.0
 tolerance: 0.05            # edge-length error counted as success

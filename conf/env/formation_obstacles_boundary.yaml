@@ -3,5 +3,5 @@ defaults:
   - formation
   - _self_
 n_obstacles: 2
-n_obstacle_neighbors: 2
+n_constraint_obstacles: 2
 boundary: 1.0

@@ -6,5 +6,5 @@ scenario: obstacles
 n_obstacles: 2             # static obstacles
 obstacle_size: 0.2         # obstacle radius
 obstacle_penalty: 1.0      # reward penalty per obstacle contact
-n_obstacle_neighbors: 2    # nearest obstacles with a collision constraint
+n_constraint_obstacles: 2    # nearest obstacles with a collision constraint
 spawn_apart: true          # agents start apart (false: drawn independently, as in mpe2)

@@ -13,7 +13,7 @@ max_speed: 1.0
 reward: table              # table: the seed's angle/distance/collision table | shaped: -distance
 collision_penalty: 10.0
 ground: true               # floor at z = 0 (and a floor constraint)
-n_agent_neighbors: 2
-n_obstacle_neighbors: 0
+n_constraint_agents: 2
+n_constraint_obstacles: 0
 constraint_margin: 0.0
 capture_radius: 0.1        # distance counted as reaching the target

@@ -50,7 +50,7 @@ def neighbour_count(name: str, requested: int | None, available: int) -> int:
     """How many nearest neighbours of one kind an agent is constrained against.
 
     Args:
-        name: the scenario parameter, for the error message (``"n_agent_neighbors"``).
+        name: the scenario parameter, for the error message (``"n_constraint_agents"``).
         requested: the count asked for, or ``None`` for the default ``min(2, available)``.
         available: how many neighbours of that kind an agent has.
 
@@ -85,9 +85,9 @@ def _wall_normals(dim_p: int) -> np.ndarray:
 def collision_constraints(
     world: World,
     force_jacobian: np.ndarray | float | None,
-    n_agent_neighbors: int,
+    n_constraint_agents: int,
     obstacle_idx: np.ndarray | None = None,
-    n_obstacle_neighbors: int = 0,
+    n_constraint_obstacles: int = 0,
     margin: float = 0.0,
     boundary: float | Sequence[float] | None = None,
     agent_pairs: np.ndarray | None = None,
@@ -100,9 +100,9 @@ def collision_constraints(
             gain ``g`` (a scalar or ``[N]``, :meth:`.Scenario.force_gain`), which gives
             the same jacobian without the matrix product; or ``None`` (no analytic
             jacobian).
-        n_agent_neighbors: number of nearest other agents constrained against.
+        n_constraint_agents: number of nearest other agents constrained against.
         obstacle_idx: entity indices of the obstacles, ``[M]``.
-        n_obstacle_neighbors: number of nearest obstacles constrained against.
+        n_constraint_obstacles: number of nearest obstacles constrained against.
         margin: extra clearance added to the sum of radii.
         boundary: half-width ``L`` of the arena (one for every axis, or one per
             axis), adds ``2·D`` wall constraints.
@@ -111,14 +111,14 @@ def collision_constraints(
             partner hold :data:`ABSENT_VALUE` with a zero jacobian and partner ``-1``.
 
     Returns:
-        :class:`Constraints` with ``K = n_agent_neighbors + n_obstacle_neighbors
+        :class:`Constraints` with ``K = n_constraint_agents + n_constraint_obstacles
         (+ 2·D)`` columns, ordered: agents (nearest first), obstacles (nearest
         first), walls (``+x, −x, +y, −y, …``).
     """
     n_agents, num_envs, dim_p = world.n_agents, world.num_envs, world.dim_p
     obstacle_idx = np.zeros(0, dtype=int) if obstacle_idx is None else np.asarray(obstacle_idx)
-    neighbour_count("n_agent_neighbors", n_agent_neighbors, n_agents - 1)
-    neighbour_count("n_obstacle_neighbors", n_obstacle_neighbors, len(obstacle_idx))
+    neighbour_count("n_constraint_agents", n_constraint_agents, n_agents - 1)
+    neighbour_count("n_constraint_obstacles", n_constraint_obstacles, len(obstacle_idx))
     # Computed batch-last, [N, …, B], the layout of the world's state: numpy's loops then
     # run along the batch. The results are [B, N, …] views.
     q = stopping_points(world).transpose(1, 2, 0)  # [E, D, B]
@@ -183,8 +183,8 @@ def collision_constraints(
     allowed = ~np.eye(n_agents, dtype=bool)  # [N, N]
     if agent_pairs is not None:
         allowed &= np.asarray(agent_pairs, dtype=bool)
-    add_pairs(np.arange(n_agents), n_agent_neighbors, allowed)
-    add_pairs(obstacle_idx, n_obstacle_neighbors, None)
+    add_pairs(np.arange(n_agents), n_constraint_agents, allowed)
+    add_pairs(obstacle_idx, n_constraint_obstacles, None)
     if boundary is not None:
         walls = _wall_normals(dim_p)  # [2·D, D]
         half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (dim_p,)), 2)

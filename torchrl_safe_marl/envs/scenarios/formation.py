@@ -28,8 +28,8 @@ Reward, seed 001 eq. (15) and (17)::
 so ``R(i) = 0`` exactly when every edge has its length, nothing overlaps and the
 agents keep inside ``0.9·L``.
 
-Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other agents,
-the ``n_obstacle_neighbors`` nearest obstacles, and with a boundary the ``2·D`` walls.
+Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other agents,
+the ``n_constraint_obstacles`` nearest obstacles, and with a boundary the ``2·D`` walls.
 Info: ``collisions`` (agents and obstacles overlapped), ``distance`` (mean
 ``| ‖p_i − p_j‖ − ‖e_ij‖ |`` over the agent's edges), ``success`` (every edge of the
 world within ``tolerance`` of its length).
@@ -73,9 +73,9 @@ class Formation(Scenario):
         edge_prob: probability of each edge beyond the spanning tree.
         agent_penalty: cost of overlapping another agent.
         obstacle_penalty: cost of overlapping an obstacle.
-        n_agent_neighbors: other agents each agent has a collision constraint for,
+        n_constraint_agents: other agents each agent has a collision constraint for,
             default ``min(2, N − 1)``.
-        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+        n_constraint_obstacles: obstacles each agent has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         tolerance: edge-length error below which the formation counts as formed.
@@ -102,8 +102,8 @@ class Formation(Scenario):
         edge_prob: float = 0.5,
         agent_penalty: float = 1.0,
         obstacle_penalty: float = 1.0,
-        n_agent_neighbors: int | None = None,
-        n_obstacle_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
+        n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         tolerance: float = 0.05,
     ) -> None:
@@ -124,11 +124,11 @@ class Formation(Scenario):
         self.edge_prob = float(edge_prob)
         self.agent_penalty = float(agent_penalty)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_agent_neighbors = neighbour_count(
-            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
+        self.n_constraint_agents = neighbour_count(
+            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
         )
-        self.n_obstacle_neighbors = neighbour_count(
-            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
+        self.n_constraint_obstacles = neighbour_count(
+            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
         )
         self.constraint_margin = float(constraint_margin)
         self.tolerance = float(tolerance)
@@ -260,9 +260,9 @@ class Formation(Scenario):
         return collision_constraints(
             world,
             self.force_gain(world),
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
-            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
             boundary=self.boundary,
         )

@@ -11,7 +11,7 @@ Reward (mpe2 ``SimpleEnv._execute_world_step`` with ``local_ratio``)::
 
     r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖) + local_ratio · (−#{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
 
-Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other agents.
+Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other agents.
 Positions are drawn as in mpe2, each uniform in ``[-1, 1]``, so an episode may start
 with agents overlapping; ``spawn_apart=True`` redraws agents closer than
 ``2 · agent_size`` (:func:`.placement.place_apart`), so that every episode starts in
@@ -51,7 +51,7 @@ class Navigation(Scenario):
         local_ratio: weight of the local collision penalty against the global
             coverage reward (mpe2 default 0.5).
         agent_size: agent radius (mpe2: 0.15).
-        n_agent_neighbors: other agents each agent has a collision constraint for,
+        n_constraint_agents: other agents each agent has a collision constraint for,
             default ``min(2, N − 1)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         include_comm: keep mpe2's zero communication slots in the observation so
@@ -76,7 +76,7 @@ class Navigation(Scenario):
         n_landmarks: int | None = None,
         local_ratio: float = 0.5,
         agent_size: float = 0.15,
-        n_agent_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
         constraint_margin: float = 0.0,
         include_comm: bool = True,
         terminate_on_success: bool = False,
@@ -88,8 +88,8 @@ class Navigation(Scenario):
         self.n_landmarks = self.n_agents if n_landmarks is None else int(n_landmarks)
         self.local_ratio = float(local_ratio)
         self.agent_size = float(agent_size)
-        self.n_agent_neighbors = neighbour_count(
-            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
+        self.n_constraint_agents = neighbour_count(
+            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
         )
         self.constraint_margin = float(constraint_margin)
         self.include_comm = include_comm
@@ -158,7 +158,7 @@ class Navigation(Scenario):
         return collision_constraints(
             world,
             self.force_gain(world),
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             margin=self.constraint_margin,
         )
 

@@ -17,8 +17,8 @@ Reward, seed 001 eq. (15)–(16) with navigation's ``local_ratio`` weighting::
     T_s = −Σ_l min_j ‖p_j − p_l‖,
     C_a(i) = −#{agents i overlaps},  C_o(i) = −obstacle_penalty · #{obstacles i overlaps}
 
-Constraints: the ``n_agent_neighbors`` nearest other agents, then the
-``n_obstacle_neighbors`` nearest obstacles (see :mod:`.constraints`).
+Constraints: the ``n_constraint_agents`` nearest other agents, then the
+``n_constraint_obstacles`` nearest obstacles (see :mod:`.constraints`).
 Info: ``collisions`` (agents and obstacles overlapped), ``obstacle_collisions``,
 ``distance`` (``−T_s``, the same for every agent), ``success`` (every landmark within
 0.1 of an agent). Agents and landmarks are drawn in ``[−1, 1]^D`` as in navigation,
@@ -52,10 +52,10 @@ class Obstacles(Navigation):
         n_obstacles: number of static obstacles ``M`` (seed 001: 2).
         obstacle_size: obstacle radius (mpe2 ``simple_tag``: 0.2).
         obstacle_penalty: weight of an obstacle collision against an agent collision.
-        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+        n_constraint_obstacles: obstacles each agent has a collision constraint for,
             default ``min(2, M)``.
         **navigation_kwargs: the parameters of :class:`.Navigation` (``n_landmarks``,
-            ``local_ratio``, ``agent_size``, ``n_agent_neighbors``,
+            ``local_ratio``, ``agent_size``, ``n_constraint_agents``,
             ``constraint_margin``, ``include_comm``, ``terminate_on_success``,
             ``spawn_apart``, here ``True`` by default).
 
@@ -76,11 +76,11 @@ class Obstacles(Navigation):
         n_obstacles: int = 2,
         obstacle_size: float = 0.2,
         obstacle_penalty: float = 1.0,
-        n_obstacle_neighbors: int | None = None,
+        n_constraint_obstacles: int | None = None,
         n_landmarks: int | None = None,
         local_ratio: float = 0.5,
         agent_size: float = 0.15,
-        n_agent_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
         constraint_margin: float = 0.0,
         include_comm: bool = True,
         terminate_on_success: bool = False,
@@ -91,7 +91,7 @@ class Obstacles(Navigation):
             n_landmarks=n_landmarks,
             local_ratio=local_ratio,
             agent_size=agent_size,
-            n_agent_neighbors=n_agent_neighbors,
+            n_constraint_agents=n_constraint_agents,
             constraint_margin=constraint_margin,
             include_comm=include_comm,
             terminate_on_success=terminate_on_success,
@@ -102,8 +102,8 @@ class Obstacles(Navigation):
         self.n_obstacles = int(n_obstacles)
         self.obstacle_size = float(obstacle_size)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_obstacle_neighbors = neighbour_count(
-            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
+        self.n_constraint_obstacles = neighbour_count(
+            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
         )
 
     @property
@@ -162,9 +162,9 @@ class Obstacles(Navigation):
         return collision_constraints(
             world,
             self.force_gain(world),
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
-            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
         )
 

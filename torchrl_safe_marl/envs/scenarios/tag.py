@@ -28,8 +28,8 @@ evader ``e`` ``+0.1 · Σ_p ‖p_e − p_p‖``.
 
 Constraints (see :mod:`.constraints`): a catch is the pursuers' goal and the evaders'
 loss, not a safety violation, so agents are constrained only against their
-``n_agent_neighbors`` nearest *team mates* (slots beyond a team's size are inactive,
-``constraints.ABSENT_VALUE``), then the ``n_obstacle_neighbors`` nearest obstacles.
+``n_constraint_agents`` nearest *team mates* (slots beyond a team's size are inactive,
+``constraints.ABSENT_VALUE``), then the ``n_constraint_obstacles`` nearest obstacles.
 Info: ``catches`` (pursuer: evaders it overlaps; evader: pursuers overlapping it),
 ``collisions`` (team mates and obstacles overlapped), ``distance`` (pursuer: to the
 nearest evader; evader: to the nearest pursuer), ``success`` (pursuer: every evader
@@ -80,9 +80,9 @@ class Tag(Scenario):
         pursuer_max_speed, evader_max_speed: speed limits (mpe2: 1.0, 1.3).
         catch_reward: reward of a catch to the pursuers, cost to the evader (mpe2: 10).
         shaping: add mpe2's distance shaping.
-        n_agent_neighbors: team mates each agent has a collision constraint for,
+        n_constraint_agents: team mates each agent has a collision constraint for,
             default ``min(2, max(P, E) − 1)``.
-        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+        n_constraint_obstacles: obstacles each agent has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         terminate_on_success: end the episode when every evader is caught at once
@@ -115,8 +115,8 @@ class Tag(Scenario):
         evader_max_speed: float = 1.3,
         catch_reward: float = 10.0,
         shaping: bool = False,
-        n_agent_neighbors: int | None = None,
-        n_obstacle_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
+        n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         terminate_on_success: bool = False,
     ) -> None:
@@ -137,11 +137,11 @@ class Tag(Scenario):
         self.catch_reward = float(catch_reward)
         self.shaping = shaping
         largest_team = max(self.n_pursuers, self.n_evaders)
-        self.n_agent_neighbors = neighbour_count(
-            "n_agent_neighbors", n_agent_neighbors, largest_team - 1
+        self.n_constraint_agents = neighbour_count(
+            "n_constraint_agents", n_constraint_agents, largest_team - 1
         )
-        self.n_obstacle_neighbors = neighbour_count(
-            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
+        self.n_constraint_obstacles = neighbour_count(
+            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
         )
         self.constraint_margin = float(constraint_margin)
         self.terminate_on_success = terminate_on_success
@@ -259,9 +259,9 @@ class Tag(Scenario):
         return collision_constraints(
             world,
             self.force_gain(world),
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
-            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
             agent_pairs=self._team_mates,
         )

@@ -26,9 +26,9 @@ class TargetScenario(Scenario):
         n_agents: number of agents ``N`` (and of targets).
         n_obstacles: number of static obstacles ``M``.
         obstacle_size: obstacle radius.
-        n_agent_neighbors: other agents each agent has a collision constraint for,
+        n_constraint_agents: other agents each agent has a collision constraint for,
             default ``min(2, N − 1)``.
-        n_obstacle_neighbors: obstacles each agent has a collision constraint for,
+        n_constraint_obstacles: obstacles each agent has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         capture_radius: distance to the target that counts as reached.
@@ -41,8 +41,8 @@ class TargetScenario(Scenario):
         n_agents: int,
         n_obstacles: int,
         obstacle_size: float,
-        n_agent_neighbors: int | None,
-        n_obstacle_neighbors: int | None,
+        n_constraint_agents: int | None,
+        n_constraint_obstacles: int | None,
         constraint_margin: float,
         capture_radius: float,
     ) -> None:
@@ -51,11 +51,11 @@ class TargetScenario(Scenario):
             raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
         self.n_obstacles = int(n_obstacles)
         self.obstacle_size = float(obstacle_size)
-        self.n_agent_neighbors = neighbour_count(
-            "n_agent_neighbors", n_agent_neighbors, self.n_agents - 1
+        self.n_constraint_agents = neighbour_count(
+            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
         )
-        self.n_obstacle_neighbors = neighbour_count(
-            "n_obstacle_neighbors", n_obstacle_neighbors, self.n_obstacles
+        self.n_constraint_obstacles = neighbour_count(
+            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
         )
         self.constraint_margin = float(constraint_margin)
         self.capture_radius = float(capture_radius)

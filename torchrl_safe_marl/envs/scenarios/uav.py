@@ -36,8 +36,8 @@ before the step into ``prev_distance`` ``[B, N]`` and records the new one; a res
 sets both for the reset worlds, so the first step of an episode compares with its
 start. One instance therefore drives one world.
 
-Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other UAVs,
-the ``n_obstacle_neighbors`` nearest obstacles, and with ``ground`` the floor
+Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other UAVs,
+the ``n_constraint_obstacles`` nearest obstacles, and with ``ground`` the floor
 ``r_i − q_i,z ≤ 0`` on the stopping point ``q``. Info: ``collisions`` (UAVs and
 obstacles overlapped), ``distance`` (to the UAV's own target), ``success``
 (within ``capture_radius`` of it), ``angle`` (``α``).
@@ -74,9 +74,9 @@ class UAV(TargetScenario):
         reward: ``"table"`` (the seed's table) or ``"shaped"`` (negative distance).
         collision_penalty: cost of each UAV or obstacle overlapped (seed: 10).
         ground: bound the arena below by ``z = 0``.
-        n_agent_neighbors: other UAVs each UAV has a collision constraint for,
+        n_constraint_agents: other UAVs each UAV has a collision constraint for,
             default ``min(2, N − 1)``.
-        n_obstacle_neighbors: obstacles each UAV has a collision constraint for,
+        n_constraint_obstacles: obstacles each UAV has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         capture_radius: distance to the target that counts as reached.
@@ -105,8 +105,8 @@ class UAV(TargetScenario):
         reward: str = "table",
         collision_penalty: float = 10.0,
         ground: bool = True,
-        n_agent_neighbors: int | None = None,
-        n_obstacle_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
+        n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         capture_radius: float = 0.1,
     ) -> None:
@@ -114,8 +114,8 @@ class UAV(TargetScenario):
             n_agents,
             n_obstacles,
             obstacle_size,
-            n_agent_neighbors,
-            n_obstacle_neighbors,
+            n_constraint_agents,
+            n_constraint_obstacles,
             constraint_margin,
             capture_radius,
         )
@@ -230,9 +230,9 @@ class UAV(TargetScenario):
         collision = collision_constraints(
             world,
             None,
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
-            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
         )
         if not self.ground:

@@ -37,8 +37,8 @@ the same ratio)::
     r_i = u_i · (g_i − p_i)/‖g_i − p_i‖ / max_linear_speed
           − collision_penalty · [i overlaps a robot or obstacle, or is out of the arena]
 
-Constraints (see :mod:`.constraints`): the ``n_agent_neighbors`` nearest other
-robots, the ``n_obstacle_neighbors`` nearest obstacles and the 4 arena walls.
+Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other
+robots, the ``n_constraint_obstacles`` nearest obstacles and the 4 arena walls.
 Info: ``collisions`` (robots and obstacles overlapped), ``out_of_bounds``,
 ``distance`` (to the robot's target), ``success`` (within ``capture_radius`` of it).
 """
@@ -75,9 +75,9 @@ class Unicycle(TargetScenario):
         max_linear_speed: speed at ``a_v = ±1``.
         max_angular_speed: turn rate at ``a_ω = ±1``, rad per unit time.
         collision_penalty: cost of a collision (seed: 5000 against a goal scale of 1000).
-        n_agent_neighbors: other robots each robot has a collision constraint for,
+        n_constraint_agents: other robots each robot has a collision constraint for,
             default ``min(2, N − 1)``.
-        n_obstacle_neighbors: obstacles each robot has a collision constraint for,
+        n_constraint_obstacles: obstacles each robot has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         capture_radius: distance to the target that counts as reached.
@@ -105,8 +105,8 @@ class Unicycle(TargetScenario):
         max_linear_speed: float = 0.5,
         max_angular_speed: float = np.pi,
         collision_penalty: float = 5.0,
-        n_agent_neighbors: int | None = None,
-        n_obstacle_neighbors: int | None = None,
+        n_constraint_agents: int | None = None,
+        n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         capture_radius: float = 0.05,
     ) -> None:
@@ -114,8 +114,8 @@ class Unicycle(TargetScenario):
             n_agents,
             n_obstacles,
             obstacle_size,
-            n_agent_neighbors,
-            n_obstacle_neighbors,
+            n_constraint_agents,
+            n_constraint_obstacles,
             constraint_margin,
             capture_radius,
         )
@@ -206,9 +206,9 @@ class Unicycle(TargetScenario):
         return collision_constraints(
             world,
             None,
-            n_agent_neighbors=self.n_agent_neighbors,
+            n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
-            n_obstacle_neighbors=self.n_obstacle_neighbors,
+            n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
             boundary=self.arena,
         )
