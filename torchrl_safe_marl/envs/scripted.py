@@ -1,14 +1,19 @@
-"""A scripted reference controller for cooperative navigation.
+"""Scripted reference controllers.
 
-Each step, agents are assigned to landmarks by the assignment of least total
-distance (all permutations for ``N ≤ 7``, greedy beyond), then each steers to its
-landmark with a PD law ``a = clip(k_p·(p_target − p) − k_d·v, −1, 1)``. Learning
-results on ``navigation`` are stated against it.
+* :class:`NavigationController` (cooperative navigation): each step, agents are
+  assigned to landmarks by the assignment of least total distance (all permutations
+  for ``N ≤ 7``, greedy beyond), then each steers to its landmark with a PD law
+  ``a = clip(k_p·(p_target − p) − k_d·v, −1, 1)``. Learning results on
+  ``navigation`` are stated against it.
+* :class:`TargetSeekingUAVController` (the 3-D ``uav`` scenario): every UAV points its
+  thrust straight at its target. Every UAV converges and none yields, the hardest
+  case for a safety layer, whose benchmark it drives.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -92,4 +97,39 @@ class NavigationController(TensorDictModuleBase):
         )  # [B, N, 2]
         action = self.position_gain * (target - position) - self.velocity_gain * velocity
         tensordict.set(self.action_key, action.clamp(-1.0, 1.0))
+        return tensordict
+
+
+class TargetSeekingUAVController(TensorDictModuleBase):
+    """Pitch and yaw pointed at each UAV's own target (``uav`` scenario).
+
+    Reads the UAV's position ``p`` and target ``p_target`` from the first entries of
+    its observation (``[p (3), v (3), p_target (3), …]``) and writes the action that
+    points the thrust along ``p_target − p``: ``a_yaw = atan2(Δy, Δx)/π``,
+    ``a_pitch = atan2(Δz, ‖(Δx, Δy)‖)/(π/2)``.
+
+    Args:
+        group: the UAVs' group name.
+
+    Examples:
+        >>> from torchrl_safe_marl.envs import ParticleEnv
+        >>> env = ParticleEnv("uav", num_envs=4, n_agents=3, seed=0)
+        >>> rollout = env.rollout(25, TargetSeekingUAVController())
+        >>> bool((rollout["next", "agents", "info", "distance"][:, -1] < 0.5).float().mean() > 0.5)
+        True
+    """
+
+    def __init__(self, group: str = "agents") -> None:
+        super().__init__()
+        self.observation_key: NestedKey = (group, "observation")
+        self.action_key: NestedKey = (group, "action")
+        self.in_keys = [self.observation_key]
+        self.out_keys = [self.action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key)  # [*, N, O]
+        delta = obs[..., 6:9] - obs[..., 0:3]  # p_target − p, [*, N, 3]
+        yaw = torch.atan2(delta[..., 1], delta[..., 0]) / math.pi
+        pitch = torch.atan2(delta[..., 2], delta[..., :2].norm(dim=-1)) / (math.pi / 2)
+        tensordict.set(self.action_key, torch.stack([pitch, yaw], dim=-1))
         return tensordict

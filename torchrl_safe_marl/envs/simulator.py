@@ -138,7 +138,9 @@ class ParticleSimulator:
             jacobian = np.zeros((*constraints.jacobian.shape[:-1], self.action_dim))
             jacobian[..., 2::2] = constraints.jacobian
             jacobian[..., 1::2] = -constraints.jacobian
-            constraints = Constraints(constraints.value, jacobian, constraints.partner)
+            constraints = Constraints(
+                constraints.value, jacobian, constraints.partner, constraints.force_jacobian
+            )
         return Observation(
             observation=scenario.observation(world),
             position=world.agent_pos.copy(),

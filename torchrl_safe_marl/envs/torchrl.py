@@ -145,6 +145,10 @@ class ParticleEnv(EnvBase):
             }
             if sample.constraints.jacobian is not None:
                 group_obs["constraint_jacobian"] = unbounded(n_constraints, action_dim)
+            if sample.constraints.force_jacobian is not None:
+                group_obs["constraint_force_jacobian"] = unbounded(
+                    n_constraints, self.scenario.dim_p
+                )
             observation[group] = Composite(group_obs, shape=shape, device=device)
             action[group] = Composite(
                 {"action": Bounded(low, high, shape=(*shape, action_dim), device=device)},
@@ -250,6 +254,10 @@ class ParticleEnv(EnvBase):
             }
             if obs.constraints.jacobian is not None:
                 group_td["constraint_jacobian"] = tensor(obs.constraints.jacobian[:, agents])
+            if obs.constraints.force_jacobian is not None:
+                group_td["constraint_force_jacobian"] = tensor(
+                    obs.constraints.force_jacobian[:, agents]
+                )
             if reward is not None:
                 group_td["reward"] = tensor(reward[:, agents, None])
             for key, flag in root_flags.items():

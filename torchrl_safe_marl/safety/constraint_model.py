@@ -26,6 +26,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
+from torchrl_safe_marl.envs.actuators import Actuator
+
 __all__ = ["AnalyticConstraintModel", "ConstraintModelConfig", "LearnedConstraintModel"]
 
 _ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh, "elu": nn.functional.elu}
@@ -267,15 +269,30 @@ class LearnedConstraintModel(TensorDictModuleBase):
 
 
 class AnalyticConstraintModel(TensorDictModuleBase):
-    """The environment's own first-order sensitivity ``∂c_k(s')/∂a_i``.
+    """The environment's own first-order model of its constraints.
 
-    Reads ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` (written by
-    :class:`~torchrl_safe_marl.envs.ParticleEnv` for its coasting-path constraints)
-    and writes it as ``(group, "constraint_grad")``, the key the safety layer reads.
+    Where the force is linear in the action, the env writes ``∂c_k(s')/∂a_i`` itself
+    as ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` and this model passes it on
+    as ``(group, "constraint_grad")``, the key the safety layer reads.
+
+    With an ``actuator`` (a force not linear in the action, such as the UAV's
+    thrust pointed by pitch and yaw), the env writes the sensitivity to the force,
+    ``J = ∂c_k(s')/∂F`` ``(group, "constraint_force_jacobian")`` ``[*, N, K, D]``, and
+    the model linearizes at the action it reads, ``ā`` (the proposal ``ã``, or the
+    layer's last iterate when it re-linearizes)::
+
+        c_k(s') ≈ ĉ_k + g_kᵀ(a_i − ā_i),   g_k = J_k·∂F/∂a(ā_i),
+        ĉ_k = c_k + J_k·(F(ā_i) − F(ā_j))   (j the constraint's partner, if any)
+
+    with the partner held at its own ``ā_j``. It writes ``g`` under ``out_key``,
+    ``ĉ`` under ``(group, "constraint_prediction")`` and the partner's sensitivity
+    ``−J_k·∂F/∂a(ā_j)`` under ``(group, "constraint_partner_grad")`` (read by the
+    joint projection).
 
     Keyword Args:
         group: the agents' group.
-        jacobian_key: key read, ``(group, "constraint_jacobian")`` by default.
+        actuator: the force map, ``None`` for an env that writes ``∂c/∂a``.
+        jacobian_key: key read without an actuator, ``(group, "constraint_jacobian")``.
         out_key: key written, ``(group, "constraint_grad")`` by default.
 
     Examples:
@@ -283,20 +300,42 @@ class AnalyticConstraintModel(TensorDictModuleBase):
         >>> td = TensorDict({("agents", "constraint_jacobian"): torch.ones(2, 3, 4, 2)}, [2])
         >>> AnalyticConstraintModel()(td)["agents", "constraint_grad"].shape
         torch.Size([2, 3, 4, 2])
+        >>> from torchrl_safe_marl.envs.actuators import ThrustActuator
+        >>> model = AnalyticConstraintModel(actuator=ThrustActuator(accel=2.0))
+        >>> td = TensorDict({
+        ...     ("agents", "constraint_force_jacobian"): torch.ones(2, 3, 4, 3),
+        ...     ("agents", "constraint"): torch.zeros(2, 3, 4),
+        ...     ("agents", "constraint_partner"): torch.full((2, 3, 4), -1),
+        ...     ("agents", "action"): torch.zeros(2, 3, 2),
+        ... }, [2])
+        >>> model(td)["agents", "constraint_prediction"][0, 0]
+        tensor([2., 2., 2., 2.])
     """
 
     def __init__(
         self,
         *,
         group: str = "agents",
+        actuator: Actuator | None = None,
         jacobian_key: NestedKey | None = None,
         out_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
-        self.jacobian_key = _group_key(group, jacobian_key, "constraint_jacobian")
+        self.actuator = actuator
         self.out_key = _group_key(group, out_key, "constraint_grad")
-        self.in_keys = [self.jacobian_key]
-        self.out_keys = [self.out_key]
+        if actuator is None:
+            self.jacobian_key = _group_key(group, jacobian_key, "constraint_jacobian")
+            self.in_keys = [self.jacobian_key]
+            self.out_keys = [self.out_key]
+            return
+        self.jacobian_key = _group_key(group, jacobian_key, "constraint_force_jacobian")
+        self.constraint_key = (group, "constraint")
+        self.partner_key = (group, "constraint_partner")
+        self.action_key = (group, "action")
+        self.prediction_key = (group, "constraint_prediction")
+        self.partner_grad_key = (group, "constraint_partner_grad")
+        self.in_keys = [self.jacobian_key, self.constraint_key, self.partner_key, self.action_key]
+        self.out_keys = [self.out_key, self.prediction_key, self.partner_grad_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         jacobian = tensordict.get(self.jacobian_key, None)
@@ -305,5 +344,40 @@ class AnalyticConstraintModel(TensorDictModuleBase):
                 f"{self.jacobian_key} not found: the analytic constraint model needs an env "
                 "that writes its constraint jacobian (use LearnedConstraintModel otherwise)"
             )
-        tensordict.set(self.out_key, jacobian)
+        if self.actuator is None:
+            tensordict.set(self.out_key, jacobian)
+            return tensordict
+        action = tensordict.get(self.action_key)  # ā, [*, N, A]
+        partner = tensordict.get(self.partner_key)  # [*, N, K]
+        force = self.actuator.force(action)  # [*, N, D]
+        force_grad = self.actuator.jacobian(action)  # [*, N, D, A]
+        has_partner = (partner >= 0).unsqueeze(-1)  # [*, N, K, 1]
+        index = partner.clamp_min(0)
+        partner_force = _gather_agents(force, index) * has_partner  # [*, N, K, D]
+        partner_force_grad = _gather_agents(force_grad, index)  # [*, N, K, D, A]
+        relative_force = force.unsqueeze(-2) - partner_force
+        prediction = tensordict.get(self.constraint_key) + (jacobian * relative_force).sum(-1)
+        grad = (jacobian.unsqueeze(-1) * force_grad.unsqueeze(-3)).sum(-2)  # [*, N, K, A]
+        partner_grad = -(jacobian.unsqueeze(-1) * partner_force_grad).sum(-2) * has_partner
+        tensordict.set(self.out_key, grad)
+        tensordict.set(self.prediction_key, prediction)
+        tensordict.set(self.partner_grad_key, partner_grad)
         return tensordict
+
+
+def _gather_agents(values: Tensor, index: Tensor) -> Tensor:
+    """``values[..., index[..., i, k], :]`` for per-agent values ``[*, N, *F]``.
+
+    Args:
+        values: ``[*, N, *F]``.
+        index: agent indices ``[*, N, K]``.
+
+    Returns:
+        ``[*, N, K, *F]``.
+    """
+    lead = index.shape[:-2]
+    n_agents, n_slots = index.shape[-2:]
+    feature = values.shape[len(lead) + 1 :]
+    flat = index.reshape(*lead, n_agents * n_slots)
+    flat = flat.reshape(*flat.shape, *(1,) * len(feature)).expand(*flat.shape, *feature)
+    return torch.gather(values, len(lead), flat).reshape(*lead, n_agents, n_slots, *feature)

@@ -112,6 +112,12 @@ class SafetyLayer(TensorDictModuleBase):
         max_iter: iteration cap of the exact solvers.
         intervention_tol: smallest change of the clipped action counted as an
             intervention.
+        iterations: sequential linearization: the constraint model is linearized at
+            the proposal ``ã``, the projection solved, and for each further iteration
+            the model linearized again at the last ``a*`` and ``ã`` projected again
+            (only where the model reads the action, i.e. where the action acts
+            nonlinearly; the ``"qp"`` solver then also holds each pair partner at its
+            last iterate).
         action_key, action_raw_key, constraint_key, grad_key, partner_key,
         safety_key: the keys, by default ``(group, "action")``,
             ``(group, "action_raw")``, ``(group, "constraint")``, the model's output
@@ -150,6 +156,7 @@ class SafetyLayer(TensorDictModuleBase):
         tol: float = DEFAULT_TOL,
         max_iter: int = DEFAULT_MAX_ITER,
         intervention_tol: float = 1e-6,
+        iterations: int = 1,
         action_key: NestedKey | None = None,
         action_raw_key: NestedKey | None = None,
         constraint_key: NestedKey | None = None,
@@ -162,6 +169,9 @@ class SafetyLayer(TensorDictModuleBase):
             raise ValueError(f"unknown solver {solver!r}; known solvers: {', '.join(SOLVERS)}")
         if not rho > 0:
             raise ValueError(f"rho must be positive, got {rho}")
+        if int(iterations) < 1:
+            raise ValueError(f"iterations must be at least 1, got {iterations}")
+        self.iterations = int(iterations)
         self.constraint_model = constraint_model
         self.group = group
         self.solver = solver
@@ -178,6 +188,12 @@ class SafetyLayer(TensorDictModuleBase):
             grad_key = constraint_model.out_keys[0]
         self.grad_key = _key(group, grad_key, "constraint_grad")
         self.partner_key = _key(group, partner_key, "constraint_partner")
+        self.prediction_key = (group, "constraint_prediction")
+        self.partner_grad_key = (group, "constraint_partner_grad")
+        # a model that reads the action linearizes at it: the layer can re-linearize
+        self.linearizes_at_action = constraint_model is not None and self.action_key in list(
+            constraint_model.in_keys
+        )
         safety = _key(group, safety_key, "safety")
         safety = (safety,) if isinstance(safety, str) else tuple(safety)
         self.lambda_key = (*safety, "lambda")
@@ -207,11 +223,16 @@ class SafetyLayer(TensorDictModuleBase):
     def extra_repr(self) -> str:
         return (
             f"solver={self.solver!r}, soft={self.soft}, rho={self.rho}, margin={self.margin}, "
-            f"group={self.group!r}"
+            f"iterations={self.iterations}, group={self.group!r}"
         )
 
     def project(
-        self, action: Tensor, constraint: Tensor, grad: Tensor, partner: Tensor | None = None
+        self,
+        action: Tensor,
+        constraint: Tensor,
+        grad: Tensor,
+        partner: Tensor | None = None,
+        partner_grad: Tensor | None = None,
     ) -> ProjectionResult:
         """The projection of ``action`` ``[*, N, A]``, without reading a tensordict.
 
@@ -220,6 +241,8 @@ class SafetyLayer(TensorDictModuleBase):
             constraint: ``c``, ``[*, N, K]``.
             grad: ``g``, ``[*, N, K, A]``.
             partner: ``[*, N, K]`` partner indices (``"joint"`` only; ``None``: none).
+            partner_grad: the partners' sensitivities ``[*, N, K, A]`` (``"joint"``
+                only; ``None``: the negated ``grad``).
 
         Returns:
             the :class:`~torchrl_safe_marl.safety.projection.ProjectionResult`, the
@@ -244,7 +267,15 @@ class SafetyLayer(TensorDictModuleBase):
         if partner is None:
             partner = torch.full(constraint.shape, -1, dtype=torch.long, device=constraint.device)
         return joint_projection(
-            action, constraint, grad, partner, None, threshold, low=low, high=high, **options
+            action,
+            constraint,
+            grad,
+            partner,
+            partner_grad,
+            threshold,
+            low=low,
+            high=high,
+            **options,
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -262,18 +293,15 @@ class SafetyLayer(TensorDictModuleBase):
         Returns:
             ``tensordict``.
         """
-        if use_model and self.constraint_model is not None:
-            tensordict = self.constraint_model(tensordict)
         action = tensordict.get(self.action_key)
-        constraint = tensordict.get(self.constraint_key)
-        grad = tensordict.get(self.grad_key, None)
-        if grad is None:
-            raise KeyError(
-                f"{self.grad_key} not found: give the layer a constraint model or write the "
-                "constraint sensitivities into the tensordict"
-            )
-        partner = tensordict.get(self.partner_key, None) if self.solver == "joint" else None
-        out = self.project(action, constraint, grad, partner)
+        iterations = self.iterations if use_model and self.linearizes_at_action else 1
+        point = action  # the linearization point ā: ã, then each iterate a*
+        for _ in range(iterations):
+            if use_model and self.constraint_model is not None:
+                tensordict.set(self.action_key, point)
+                tensordict = self.constraint_model(tensordict)
+            out = self._project_linearized(tensordict, action, point)
+            point = out.action
         clipped = action
         if self.low is not None:
             clipped = torch.maximum(clipped, self.low.to(action.dtype))
@@ -287,6 +315,39 @@ class SafetyLayer(TensorDictModuleBase):
         tensordict.set(self.correction_key, (out.action - action).norm(dim=-1, keepdim=True))
         tensordict.set(self.violation_key, out.violation.unsqueeze(-1))
         return tensordict
+
+    def _project_linearized(
+        self, tensordict: TensorDictBase, action: Tensor, point: Tensor
+    ) -> ProjectionResult:
+        """Project ``action`` onto the constraints linearized at ``point``.
+
+        A model that linearizes at ``ā = point`` writes the predicted next values
+        ``ĉ`` there (``(group, "constraint_prediction")``); ``ĉ + gᵀ(a − ā) ≤ C`` is
+        ``(ĉ − gᵀā) + gᵀa ≤ C``, the projection's form. Without a prediction the
+        model is linear in the action, ``ĉ = c + gᵀā``, and the offset is ``c``.
+        """
+        constraint = tensordict.get(self.constraint_key)
+        grad = tensordict.get(self.grad_key, None)
+        if grad is None:
+            raise KeyError(
+                f"{self.grad_key} not found: give the layer a constraint model or write the "
+                "constraint sensitivities into the tensordict"
+            )
+        joint = self.solver == "joint"
+        partner = tensordict.get(self.partner_key, None) if joint else None
+        partner_grad = tensordict.get(self.partner_grad_key, None) if joint else None
+        prediction = tensordict.get(self.prediction_key, None)
+        if prediction is not None:
+            constraint = prediction - (grad * point.unsqueeze(-2)).sum(-1)
+            if joint and partner_grad is not None:
+                index = partner.clamp_min(0)
+                partner_point = torch.gather(
+                    point.unsqueeze(-3).expand(*partner.shape[:-1], *point.shape[-2:]),
+                    -2,
+                    index.unsqueeze(-1).expand(*index.shape, point.shape[-1]),
+                )  # ā of each constraint's partner, [*, N, K, A]
+                constraint = constraint - (partner_grad * partner_point).sum(-1)
+        return self.project(action, constraint, grad, partner, partner_grad)
 
 
 class SafetyTransform(Transform):

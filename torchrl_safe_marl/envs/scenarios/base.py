@@ -14,6 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from torchrl_safe_marl.envs.actuators import Actuator
 from torchrl_safe_marl.envs.world import EntitySpec, World
 
 
@@ -29,11 +30,16 @@ class Constraints:
         partner: index of the other agent a constraint couples to (pairwise distance),
             ``-1`` for obstacles and boundaries, ``[B, N, K]``. The partner's
             sensitivity is the negated jacobian row (pair distances are antisymmetric).
+        force_jacobian: ``∂c_k(s')/∂F_i`` ``[B, N, K, D]``, the sensitivity to the
+            agent's control force, for scenarios whose force is not linear in the
+            action (:meth:`Scenario.actuator` then maps actions to forces); ``None``
+            otherwise.
     """
 
     value: np.ndarray
     jacobian: np.ndarray | None
     partner: np.ndarray
+    force_jacobian: np.ndarray | None = None
 
 
 class Scenario(ABC):
@@ -98,6 +104,11 @@ class Scenario(ABC):
             return None
         jacobian = np.asarray(gain)[..., None, None] * np.eye(self.dim_p, self.action_dim)
         return np.broadcast_to(jacobian, (world.num_envs, self.n_agents, *jacobian.shape[-2:]))
+
+    def actuator(self) -> Actuator | None:
+        """The torch twin of :meth:`action_force` where the force is not linear in the
+        action and the constraints publish ``force_jacobian`` (``None`` otherwise)."""
+        return None
 
     def after_step(self, world: World) -> None:  # noqa: B027 - optional hook
         """Hook run after each physics step, before observation and reward."""
