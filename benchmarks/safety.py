@@ -1,8 +1,10 @@
-"""Safety benchmark: MADDPG against Safe-MADDPG on navigation (N=3) and obstacles.
+"""Safety benchmark: MADDPG against Safe-MADDPG on navigation, obstacles and the UAV task.
 
-Trains, for seeds 0, 1, 2 and each env, MADDPG (``safety=off``) and Safe-MADDPG
+Trains, for seeds 0, 1, 2 and each env (navigation and obstacles at N = 3, the 3-D
+UAV task at N = 5), MADDPG (``safety=off``) and Safe-MADDPG
 (Dalal et al.'s safety layer after the exploration noise, with the learned
-constraint model g(o; w_k) fitted on random-action episodes first, the exact QP
+constraint model g(o; w_k) fitted on random-action episodes first, or on the UAV
+the analytic model linearized at the proposed action (:data:`SAFETY`), the exact QP
 over all constraints and the action box, soft constraints with ρ = 100, and the
 critic learning Q of the policy's proposed action ã, ``safety.critic_action=proposed``,
 charged β‖a* − ã‖, ``safety.correction_penalty``, with the task's β of
@@ -65,24 +67,36 @@ from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
 ENVS = {
     "navigation": ["env=navigation", "env.n_agents=3", "env.spawn_apart=true"],
     "obstacles": ["env=obstacles", "env.n_agents=3"],
+    # seed 000's own task; the pair clearance gets a margin of its own beside the
+    # layer's (the thrust's linearization errs more than a force's)
+    "uav": ["env=uav", "env.n_agents=5", "env.constraint_margin=0.03"],
 }
 MADDPG, SAFE = "MADDPG", "Safe-MADDPG"
-SETTINGS = {
-    MADDPG: ["safety=off"],
-    SAFE: [
-        "safety=learned",
-        "safety.model=learned",
-        "safety.solver=qp",
-        "safety.soft=true",
-        "safety.critic_action=proposed",
-    ],
+LAYER = ["safety.solver=qp", "safety.soft=true", "safety.critic_action=proposed"]
+# The constraint model per task: the learned g(o; w_k) where the env's force is linear
+# in the action; on the UAV the analytic model linearized at the proposed action.
+SAFETY = {
+    "navigation": ["safety=learned", "safety.model=learned"],
+    "obstacles": ["safety=learned", "safety.model=learned"],
+    "uav": ["safety=layer", "safety.model=analytic"],
 }
+SETTINGS = (MADDPG, SAFE)
 # β of Safe-MADDPG per task. Among agents alone (navigation) every correction is a
 # conflict the agents can avoid by coordinating, and a full charge teaches them to;
 # beside static obstacles the layer must also move agents around the obstacles, and a
 # full charge teaches them to keep away from the obstacles and the landmarks beside
-# them, so the charge is lower. Chosen on seed 0 pilots (README, "Does it make MADDPG safe?").
-CORRECTION_PENALTY = {"navigation": 1.0, "obstacles": 0.3}
+# them, so the charge is lower. Chosen on seed 0 pilots (README, "Does it make MADDPG
+# safe?"); the UAV keeps the layer's default.
+CORRECTION_PENALTY = {"navigation": 1.0, "obstacles": 0.3, "uav": 0.3}
+
+
+def setting_overrides(env: str, setting: str) -> list[str]:
+    """The overrides of one setting on one env."""
+    if setting == MADDPG:
+        return ["safety=off"]
+    return [*SAFETY[env], *LAYER, f"safety.correction_penalty={CORRECTION_PENALTY[env]}"]
+
+
 EVAL_REDUCTION, TRAIN_REDUCTION, REWARD_TOLERANCE = 0.9, 0.8, 0.1
 
 
@@ -203,10 +217,14 @@ def layer_at_evaluation(baseline: Result, safe: Result, episodes: int) -> str:
 
     For every seed the MADDPG run's last checkpoint is evaluated
     (``python -m torchrl_safe_marl.evaluate``, ``episodes`` worlds) without a layer and
-    with ``layer=<constraint_model.pt>``, the learned model that the Safe-MADDPG run
-    of the same seed fitted: the layer added to a policy trained without it.
+    with the layer of the Safe-MADDPG run of the same seed (``layer=analytic``, or
+    ``layer=<constraint_model.pt>``, the learned model it fitted): the layer added to a
+    policy trained without it.
     """
-    models = {run.seed: run.path / "constraint_model.pt" for run in safe.runs}
+    analytic = "safety.model=analytic" in SAFETY[safe.env]
+    models = {
+        run.seed: "analytic" if analytic else run.path / "constraint_model.pt" for run in safe.runs
+    }
     rows = {"alone": [], "behind": []}
     for run in baseline.runs:
         if run.seed not in models:
@@ -262,11 +280,8 @@ def main() -> None:
     runs_dir = args.reuse or args.out
     budget = [f"collector.total_frames={args.frames}"]
     for env in envs:
-        for setting, overrides in SETTINGS.items():
+        for setting in SETTINGS:
             label = f"{env}, {setting}"
-            charge = (
-                [f"safety.correction_penalty={CORRECTION_PENALTY[env]}"] if setting == SAFE else []
-            )
             sweep_dir = runs_dir / sweep_name(env, setting)
             seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
             if not seeds:
@@ -275,7 +290,7 @@ def main() -> None:
             run_sweep(
                 label,
                 sweep_dir,
-                [*ENVS[env], *overrides, *charge, *budget, *args.extra.split()],
+                [*ENVS[env], *setting_overrides(env, setting), *budget, *args.extra.split()],
                 seeds,
                 args.jobs,
             )
@@ -303,7 +318,7 @@ def main() -> None:
     print()
     print(
         f"MADDPG's final policies behind the layer at evaluation only ({args.eval_episodes} "
-        "worlds, the learned model of the Safe-MADDPG run of the same seed):\n"
+        "worlds, the constraint model of the Safe-MADDPG run of the same seed):\n"
     )
     print(
         "| env | seeds | collisions / episode, alone | reward, alone "

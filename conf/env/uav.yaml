@@ -13,7 +13,7 @@ max_speed: 1.0
 reward: table              # table: the seed's angle/distance/collision table | shaped: -distance
 collision_penalty: 10.0
 ground: true               # floor at z = 0 (and a floor constraint)
-n_constraint_agents: 2
+n_constraint_agents: null  # other UAVs with a collision constraint (null: min(4, N - 1))
 n_constraint_obstacles: 0
 constraint_margin: 0.0
 capture_radius: 0.1        # distance counted as reaching the target

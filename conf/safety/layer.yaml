@@ -8,6 +8,8 @@ soft: true               # slack ε ≥ 0 with penalty rho·‖ε‖₁: always 
 rho: 100.0               # slack penalty
 thresholds: 0.0          # C_k: the env's constraints are safe iff c_k ≤ 0
 margin: 0.02             # tighten C_k by this much against the linearization error
+iterations: 1            # sequential linearization: re-linearize at a* and project again this
+                         # many times in all (where the action acts nonlinearly, e.g. the UAV)
 critic_action: proposed  # the action stored and learned by the critic: proposed (ã) | executed (a*, as the
                          # seeds; the policy then leans on the layer, see README "Does it make MADDPG safe?")
 correction_penalty: 0.3  # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)

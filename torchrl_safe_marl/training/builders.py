@@ -166,7 +166,11 @@ def build_constraint_model(
             f"safety.model={cfg.safety.model!r} is unknown; known: {list(SAFETY_MODELS)}"
         )
     if cfg.safety.model == "analytic":
-        if (agents.group, "constraint_jacobian") not in env.observation_spec.keys(True):
+        keys = env.observation_spec.keys(True)
+        actuator = base_env(env).scenario.actuator()
+        if actuator is not None and (agents.group, "constraint_force_jacobian") in keys:
+            return AnalyticConstraintModel(group=agents.group, actuator=actuator), None
+        if (agents.group, "constraint_jacobian") not in keys:
             raise ConfigError(
                 f"safety.model=analytic needs the env's constraint_jacobian; scenario "
                 f"{cfg.env.scenario!r} has none (its actions act nonlinearly): use safety.model=learned"
@@ -215,6 +219,7 @@ def build_safety(
             rho=cfg.safety.rho,
             thresholds=cfg.safety.thresholds,
             margin=cfg.safety.margin,
+            iterations=cfg.safety.get("iterations", 1),
             action_spec=env.full_action_spec[agents.group, "action"],
         )
 

@@ -7,8 +7,10 @@ elevation ``θ = a_pitch·π/2`` and azimuth ``ψ = a_yaw·π``::
     F_i = accel · (cos θ cos ψ, cos θ sin ψ, sin θ),
 
 integrated by the particle world (damping, speed limit ``max_speed``). The force is
-not linear in the action, so :meth:`UAV.force_jacobian` is ``None`` and a safety
-layer needs the learned constraint model. With ``ground`` the arena is bounded below
+not linear in the action; its torch twin :meth:`UAV.actuator`
+(:class:`~torchrl_safe_marl.envs.actuators.ThrustActuator`) gives ``F(a)`` and the
+closed-form ``∂F/∂a``, which the analytic constraint model linearizes at the proposed
+action. With ``ground`` the arena is bounded below
 by ``z = 0``: a UAV reaching it rests there (``p_z ← max(p_z, r)``, and
 ``v_z ← max(v_z, 0)`` while ``p_z ≤ r``).
 
@@ -38,7 +40,17 @@ start. One instance therefore drives one world.
 
 Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other UAVs,
 the ``n_constraint_obstacles`` nearest obstacles, and with ``ground`` the floor
-``r_i − q_i,z ≤ 0`` on the stopping point ``q``. Info: ``collisions`` (UAVs and
+``r_i − q_i,z ≤ 0`` on the stopping point ``q``, published with their sensitivity to
+the thrust, ``∂c(s')/∂F`` (``Constraints.force_jacobian``). They are written on the
+coasting path, as in the 2-D world, and not on the next position: a UAV cannot stop,
+and its next position is already fixed (mpe2 moves a particle with its old velocity),
+so a one-step constraint on it gives the layer nothing to act on; the coasting path's
+far end, the stopping point, moves by ``F·dt²/(m·d)`` each step, exactly linear in the
+thrust, so a turn changes the path by as much as a force of the thrust's size would.
+A UAV cannot take the zero force that keeps the 2-D constraints satisfiable, but it
+can point its thrust away from a constraint (or brake by pointing it backwards); the
+linearization at the proposed action finds that turn when the thrust's sensitivity to
+pitch and yaw is not orthogonal to the constraint (it is exactly head-on). Info: ``collisions`` (UAVs and
 obstacles overlapped), ``distance`` (to the UAV's own target), ``success``
 (within ``capture_radius`` of it), ``angle`` (``α``).
 """
@@ -47,6 +59,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchrl_safe_marl.envs.actuators import ThrustActuator
 from torchrl_safe_marl.envs.scenarios.base import Constraints
 from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, stopping_points
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
@@ -75,7 +88,7 @@ class UAV(TargetScenario):
         collision_penalty: cost of each UAV or obstacle overlapped (seed: 10).
         ground: bound the arena below by ``z = 0``.
         n_constraint_agents: other UAVs each UAV has a collision constraint for,
-            default ``min(2, N − 1)``.
+            the nearest by coasting-path distance, default ``min(4, N − 1)``.
         n_constraint_obstacles: obstacles each UAV has a collision constraint for,
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
@@ -110,6 +123,8 @@ class UAV(TargetScenario):
         constraint_margin: float = 0.0,
         capture_radius: float = 0.1,
     ) -> None:
+        if n_constraint_agents is None:  # UAVs converge from every side: more than two
+            n_constraint_agents = min(4, int(n_agents) - 1)
         super().__init__(
             n_agents,
             n_obstacles,
@@ -226,23 +241,30 @@ class UAV(TargetScenario):
             return self.table_reward(world) - penalty
         return -self.target_distance(world) - penalty
 
+    def actuator(self) -> ThrustActuator:
+        return ThrustActuator(self.accel)
+
     def constraints(self, world: World) -> Constraints:
+        # unit force gain: the jacobian is ∂c(s')/∂F, the thrust map is the actuator's
         collision = collision_constraints(
             world,
-            None,
+            1.0,
             n_constraint_agents=self.n_constraint_agents,
             obstacle_idx=self.obstacle_idx,
             n_constraint_obstacles=self.n_constraint_obstacles,
             margin=self.constraint_margin,
         )
-        if not self.ground:
-            return collision
-        floor = self.uav_size - stopping_points(world)[:, : self.n_agents, 2]  # [B, N]
-        return Constraints(
-            value=np.concatenate([collision.value, floor[..., None]], axis=-1),
-            jacobian=None,
-            partner=np.concatenate([collision.partner, np.full(floor.shape + (1,), -1)], axis=-1),
-        )
+        value, force_jacobian, partner = collision.value, collision.jacobian, collision.partner
+        if self.ground:
+            # r − q_z ≤ 0 on the stopping point q, ∂q′/∂F = dt²/(m·d)
+            floor = self.uav_size - stopping_points(world)[:, : self.n_agents, 2]  # [B, N]
+            gain = world.dt**2 / (world.entities.mass[: self.n_agents] * world.damping)  # [N]
+            floor_jacobian = np.zeros((world.num_envs, self.n_agents, 1, 3))
+            floor_jacobian[..., 0, 2] = -gain
+            value = np.concatenate([value, floor[..., None]], axis=-1)
+            force_jacobian = np.concatenate([force_jacobian, floor_jacobian], axis=-2)
+            partner = np.concatenate([partner, np.full(floor.shape + (1,), -1)], axis=-1)
+        return Constraints(value, None, partner, force_jacobian=force_jacobian)
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         distance = self.target_distance(world)
