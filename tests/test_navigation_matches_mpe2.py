@@ -9,13 +9,13 @@ from mpe2 import simple_spread_v4
 from torchrl_safe_marl.envs import ParticleSimulator
 
 
-def _paired_envs(n_agents: int, seed: int, action_format: str):
+def _paired_envs(n_agents: int, seed: int, action_format: str, **local_options):
     reference = simple_spread_v4.parallel_env(
-        N=n_agents, continuous_actions=True, max_cycles=25, local_ratio=0.5
+        N=n_agents, continuous_actions=True, max_cycles=25, local_ratio=0.5, **local_options
     )
     reference.reset(seed=seed)
     ours = ParticleSimulator(
-        "navigation", num_envs=1, action_format=action_format, n_agents=n_agents
+        "navigation", num_envs=1, action_format=action_format, n_agents=n_agents, **local_options
     )
     world = reference.unwrapped.world
     for index, entity in enumerate(world.agents + world.landmarks):
@@ -25,7 +25,9 @@ def _paired_envs(n_agents: int, seed: int, action_format: str):
     return reference, ours
 
 
-def _compare(reference, ours, actions_ours, actions_reference) -> tuple[float, float]:
+def _compare(
+    reference, ours, actions_ours, actions_reference, observations: list | None = None
+) -> tuple[float, float]:
     names = reference.agents
     max_obs_gap = max_reward_gap = 0.0
     for action_ours, action_reference in zip(actions_ours, actions_reference):
@@ -34,8 +36,11 @@ def _compare(reference, ours, actions_ours, actions_reference) -> tuple[float, f
         our_obs = ours.observe().observation[0]
         reference_obs = np.stack([obs[name] for name in names])
         reference_reward = np.array([rewards[name] for name in names])
+        assert our_obs.shape == reference_obs.shape
         max_obs_gap = max(max_obs_gap, float(np.abs(our_obs - reference_obs).max()))
         max_reward_gap = max(max_reward_gap, float(np.abs(reward[0] - reference_reward).max()))
+        if observations is not None:
+            observations.append(reference_obs)
     return max_obs_gap, max_reward_gap
 
 
@@ -83,3 +88,45 @@ def test_contact_forces_match_mpe2_when_agents_collide() -> None:
         max_obs_gap = max(max_obs_gap, float(np.abs(observed.observation[0] - reference_obs).max()))
     assert collisions > 0
     assert max_obs_gap <= 1e-5
+
+
+LOCAL_OPTIONS = [
+    {"num_agent_neighbors": 2, "num_landmark_neighbors": 2, "radius": 0.8},
+    {"num_agent_neighbors": 2, "num_landmark_neighbors": 2},
+    {"radius": 0.8},
+    {"num_agent_neighbors": 6, "radius": 0.5},  # more slots than other agents: padding
+]
+
+
+def _position_slots(local_options: dict, knn_mode: str, n_agents: int) -> int:
+    """Landmark plus other-agent position slots of mpe2's partial observation."""
+    if knn_mode == "masked":
+        return n_agents + n_agents - 1
+    n_landmark_slots = local_options.get("num_landmark_neighbors") or n_agents
+    return n_landmark_slots + (local_options.get("num_agent_neighbors") or n_agents - 1)
+
+
+@pytest.mark.parametrize("knn_mode", ["compact", "masked"])
+@pytest.mark.parametrize("local_options", LOCAL_OPTIONS, ids=str)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_local_observation_matches_mpe2_partial_observability(
+    local_options: dict, knn_mode: str, seed: int
+) -> None:
+    n_agents = 5
+    reference, ours = _paired_envs(
+        n_agents, seed, action_format="mpe", knn_mode=knn_mode, **local_options
+    )
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(0.0, 1.0, size=(25, n_agents, 5)).astype(np.float32)
+    observations: list[np.ndarray] = []
+    obs_gap, reward_gap = _compare(reference, ours, actions, actions, observations)
+    assert obs_gap <= 1e-5
+    assert reward_gap <= 1e-5
+    # the options took effect: mpe2's observation is shorter than the full one or
+    # has empty slots, and shows some entities
+    n_slots = _position_slots(local_options, knn_mode, n_agents)
+    slots = np.stack(observations)[..., 4 : 4 + 2 * n_slots].reshape(25, n_agents, n_slots, 2)
+    empty = (slots == 0.0).all(axis=-1)  # [T, N, S]
+    full_size = 4 + 2 * (2 * n_agents - 1) + 2 * (n_agents - 1)
+    assert observations[0].shape[-1] < full_size or empty.any()
+    assert not empty.all()

@@ -9,3 +9,8 @@ local_ratio: 0.5           # weight of the collision penalty vs the coverage rew
 n_constraint_agents: 2       # nearest other agents with a collision constraint
 constraint_margin: 0.0     # clearance added to the sum of radii in the constraints
 spawn_apart: false         # true: agents start apart (mpe2 may start them overlapping)
+# Local observation (mpe2 simple_spread_v4 partial observability), null: the full one.
+num_agent_neighbors: null    # observe only the k nearest other agents
+num_landmark_neighbors: null # observe only the k nearest landmarks
+radius: null                 # observe only entities within this distance
+knn_mode: compact            # compact: nearest first, zero padded | masked: full layout, zeros if unseen

@@ -17,3 +17,8 @@ n_constraint_agents: null  # other UAVs with a collision constraint (null: min(4
 n_constraint_obstacles: 0
 constraint_margin: 0.0
 capture_radius: 0.1        # distance counted as reaching the target
+# Local observation (mpe2 simple_spread_v4 partial observability), null: the full one.
+num_agent_neighbors: null    # observe only the k nearest other UAVs
+num_landmark_neighbors: null # observe only the k nearest obstacles (the own target always)
+radius: null                 # observe only UAVs and obstacles within this distance
+knn_mode: compact            # compact: nearest first, zero padded | masked: full layout, zeros if unseen

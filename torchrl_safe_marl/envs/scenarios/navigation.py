@@ -7,6 +7,14 @@
      p_j − p_i for every other agent j in agent order ((N−1)·D),
      communication of the other agents ((N−1)·2, zeros: the agents are silent)]
 
+With mpe2's partial-observability options (``num_agent_neighbors``,
+``num_landmark_neighbors``, ``radius``, ``knn_mode``; :mod:`.local_observation`) the
+landmark, other-agent and communication parts hold only the observed entities:
+``knn_mode="compact"`` gives ``num_landmark_neighbors`` landmark slots and
+``num_agent_neighbors`` agent (and communication) slots, nearest first and zero
+padded, so that the size does not depend on ``N``; ``"masked"`` keeps the layout
+above with zeros for the entities not observed.
+
 Reward (mpe2 ``SimpleEnv._execute_world_step`` with ``local_ratio``)::
 
     r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖) + local_ratio · (−#{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
@@ -36,6 +44,12 @@ from torchrl_safe_marl.envs.scenarios.constraints import (
     neighbour_count,
     overlap_counts,
 )
+from torchrl_safe_marl.envs.scenarios.local_observation import (
+    KNNMode,
+    LocalObservation,
+    pairwise_distances,
+    without_self,
+)
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
@@ -58,6 +72,15 @@ class Navigation(Scenario):
             that it matches mpe2's layout exactly.
         terminate_on_success: end the episode when every landmark is covered.
         spawn_apart: start the agents at least ``2 · agent_size`` apart (mpe2 does not).
+        num_agent_neighbors: observe only this many other agents, the nearest
+            (mpe2 ``simple_spread_v4``'s option; ``None``: all of them).
+        num_landmark_neighbors: observe only this many landmarks, the nearest
+            (``None``: all of them).
+        radius: observe only the agents and landmarks within this distance
+            (``None``: no limit).
+        knn_mode: ``"compact"``: the observed entities nearest first, zero padded to
+            the counts above; ``"masked"``: the full layout, zeros for the entities
+            not observed (see :mod:`.local_observation`).
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -66,6 +89,12 @@ class Navigation(Scenario):
         >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
         >>> scenario.observation(world).shape
         (2, 3, 18)
+        >>> local = make_scenario("navigation", n_agents=10, num_agent_neighbors=3,
+        ...                       num_landmark_neighbors=3)
+        >>> world = local.make_world(num_envs=2)
+        >>> local.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> local.observation(world).shape
+        (2, 10, 22)
     """
 
     name = "navigation"
@@ -81,6 +110,10 @@ class Navigation(Scenario):
         include_comm: bool = True,
         terminate_on_success: bool = False,
         spawn_apart: bool = False,
+        num_agent_neighbors: int | None = None,
+        num_landmark_neighbors: int | None = None,
+        radius: float | None = None,
+        knn_mode: KNNMode = "compact",
     ) -> None:
         super().__init__(n_agents)
         if not 0.0 <= local_ratio <= 1.0:
@@ -95,6 +128,9 @@ class Navigation(Scenario):
         self.include_comm = include_comm
         self.terminate_on_success = terminate_on_success
         self.spawn_apart = spawn_apart
+        self.local_observation = LocalObservation(
+            num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
+        )
         self._others = other_agents(self.n_agents)  # [N, N-1], mpe2's observation order
 
     @property
@@ -122,6 +158,15 @@ class Navigation(Scenario):
             lambda: world.distances(slice(0, self.n_agents), self.landmark_slice),
         )
 
+    def other_agent_distances(self, world: World) -> np.ndarray:
+        """Distance of every agent to every other agent in agent order, ``[B, N, N−1]``."""
+
+        def compute() -> np.ndarray:
+            pos = world.agent_pos  # [B, N, D]
+            return without_self(pairwise_distances(pos, pos))
+
+        return world.memo("other_agent_distances", compute)
+
     def coverage_distance(self, world: World) -> np.ndarray:
         """Σ over landmarks of the nearest agent's distance, ``[B]``."""
         return world.memo(
@@ -134,11 +179,21 @@ class Navigation(Scenario):
         return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
     def observation(self, world: World) -> np.ndarray:
+        """mpe2 ``simple_spread`` ``Scenario.observation``, for every agent at once."""
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
         num_envs = world.num_envs
         landmarks = world.pos[:, self.landmark_slice]  # [B, L, D]
-        landmark_rel = landmarks[:, None, :, :] - pos[:, :, None, :]  # [B, N, L, D]
-        other_rel = pos[:, self._others, :] - pos[:, :, None, :]  # [B, N, N-1, D]
+        local = self.local_observation
+        if local.is_full:
+            landmark_rel = landmarks[:, None, :, :] - pos[:, :, None, :]  # [B, N, L, D]
+            other_rel = pos[:, self._others, :] - pos[:, :, None, :]  # [B, N, N-1, D]
+            n_comm = self.n_agents - 1  # communication slots, aligned with the agent slots
+        else:
+            landmark_slots = local.landmark_slots(self.landmark_distances(world))
+            landmark_rel = landmark_slots.offsets(landmarks, pos)  # [B, N, S_l, D]
+            agent_slots = local.agent_slots(self.other_agent_distances(world))
+            other_rel = agent_slots.relabel(self._others).offsets(pos, pos)  # [B, N, S_a, D]
+            n_comm = agent_slots.n_slots
         parts = [
             vel,
             pos,
@@ -146,7 +201,7 @@ class Navigation(Scenario):
             other_rel.reshape(num_envs, self.n_agents, -1),
         ]
         if self.include_comm:
-            parts.append(np.zeros((num_envs, self.n_agents, 2 * (self.n_agents - 1))))
+            parts.append(np.zeros((num_envs, self.n_agents, 2 * n_comm)))
         return np.concatenate(parts, axis=-1)
 
     def reward(self, world: World) -> np.ndarray:

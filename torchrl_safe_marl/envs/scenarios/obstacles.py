@@ -11,6 +11,13 @@ layout followed by the obstacles::
      zeros for the other agents' communication ((N−1)·2, if include_comm),
      p_o − p_i for every obstacle (M·D)]
 
+With the local-observation options of :class:`.Navigation` (``num_agent_neighbors``,
+``num_landmark_neighbors``, ``radius``, ``knn_mode``; :mod:`.local_observation`) the
+landmark and agent parts are navigation's, and the obstacles count as landmarks of
+their own kind: ``num_landmark_neighbors`` caps the landmarks and, separately, the
+obstacles (``radius`` hides both). In ``"compact"`` mode with both counts set the
+observation has fixed slot counts, its size independent of ``N`` and ``M``.
+
 Reward, seed 001 eq. (15)–(16) with navigation's ``local_ratio`` weighting::
 
     r_i = (1 − local_ratio) · T_s + local_ratio · (C_a(i) + C_o(i)),
@@ -37,6 +44,7 @@ from torchrl_safe_marl.envs.scenarios.constraints import (
     neighbour_count,
     overlap_counts,
 )
+from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
@@ -54,8 +62,16 @@ class Obstacles(Navigation):
         obstacle_penalty: weight of an obstacle collision against an agent collision.
         n_constraint_obstacles: obstacles each agent has a collision constraint for,
             default ``min(2, M)``.
-        **navigation_kwargs: the parameters of :class:`.Navigation` (``n_landmarks``,
-            ``local_ratio``, ``agent_size``, ``n_constraint_agents``,
+        num_agent_neighbors: observe only this many other agents, the nearest
+            (``None``: all of them).
+        num_landmark_neighbors: observe only this many landmarks, the nearest, and
+            only this many obstacles, the nearest (``None``: all of them).
+        radius: observe only the agents, landmarks and obstacles within this distance
+            (``None``: no limit).
+        knn_mode: ``"compact"`` (nearest first, zero padded) or ``"masked"`` (the full
+            layout, zeros for the entities not observed).
+        **navigation_kwargs: the other parameters of :class:`.Navigation`
+            (``n_landmarks``, ``local_ratio``, ``agent_size``, ``n_constraint_agents``,
             ``constraint_margin``, ``include_comm``, ``terminate_on_success``,
             ``spawn_apart``, here ``True`` by default).
 
@@ -66,6 +82,12 @@ class Obstacles(Navigation):
         >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
         >>> scenario.observation(world).shape
         (2, 3, 22)
+        >>> local = make_scenario("obstacles", n_agents=10, n_obstacles=5,
+        ...                       num_agent_neighbors=3, num_landmark_neighbors=2)
+        >>> world = local.make_world(num_envs=2)
+        >>> local.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> local.observation(world).shape
+        (2, 10, 24)
     """
 
     name = "obstacles"
@@ -85,6 +107,10 @@ class Obstacles(Navigation):
         include_comm: bool = True,
         terminate_on_success: bool = False,
         spawn_apart: bool = True,
+        num_agent_neighbors: int | None = None,
+        num_landmark_neighbors: int | None = None,
+        radius: float | None = None,
+        knn_mode: KNNMode = "compact",
     ) -> None:
         super().__init__(
             n_agents,
@@ -96,6 +122,10 @@ class Obstacles(Navigation):
             include_comm=include_comm,
             terminate_on_success=terminate_on_success,
             spawn_apart=spawn_apart,
+            num_agent_neighbors=num_agent_neighbors,
+            num_landmark_neighbors=num_landmark_neighbors,
+            radius=radius,
+            knn_mode=knn_mode,
         )
         if int(n_obstacles) < 0:
             raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
@@ -149,8 +179,12 @@ class Obstacles(Navigation):
         return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
 
     def observation(self, world: World) -> np.ndarray:
-        obstacles = world.pos[:, self.obstacle_idx]  # [B, M, D]
-        obstacle_rel = obstacles[:, None, :, :] - world.agent_pos[:, :, None, :]  # [B, N, M, D]
+        obstacles, pos = world.pos[:, self.obstacle_idx], world.agent_pos  # [B, M, D], [B, N, D]
+        if self.local_observation.is_full:
+            obstacle_rel = obstacles[:, None, :, :] - pos[:, :, None, :]  # [B, N, M, D]
+        else:
+            slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
+            obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
         obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
         return np.concatenate([super().observation(world), obstacle_rel], axis=-1)
 

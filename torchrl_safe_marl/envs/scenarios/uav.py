@@ -62,6 +62,12 @@ import numpy as np
 from torchrl_safe_marl.envs.actuators import ThrustActuator
 from torchrl_safe_marl.envs.scenarios.base import Constraints
 from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, stopping_points
+from torchrl_safe_marl.envs.scenarios.local_observation import (
+    KNNMode,
+    LocalObservation,
+    pairwise_distances,
+    without_self,
+)
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
     OBSTACLE_COLOR,
@@ -93,6 +99,16 @@ class UAV(TargetScenario):
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         capture_radius: distance to the target that counts as reached.
+        num_agent_neighbors: observe only this many other UAVs, the nearest
+            (``None``: all of them).
+        num_landmark_neighbors: observe only this many obstacles, the nearest
+            (``None``: all of them); the UAV's own target is always observed.
+        radius: observe only the other UAVs and obstacles within this distance
+            (``None``: no limit).
+        knn_mode: ``"compact"``: the observed UAVs and obstacles nearest first, their
+            absolute positions zero padded to the counts above, so that the
+            observation size does not depend on ``N``; ``"masked"``: the full layout,
+            zeros for those not observed (:mod:`.local_observation`).
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -122,6 +138,10 @@ class UAV(TargetScenario):
         n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         capture_radius: float = 0.1,
+        num_agent_neighbors: int | None = None,
+        num_landmark_neighbors: int | None = None,
+        radius: float | None = None,
+        knn_mode: KNNMode = "compact",
     ) -> None:
         if n_constraint_agents is None:  # UAVs converge from every side: more than two
             n_constraint_agents = min(4, int(n_agents) - 1)
@@ -142,6 +162,9 @@ class UAV(TargetScenario):
         self.reward_kind = reward
         self.collision_penalty = float(collision_penalty)
         self.ground = ground
+        self.local_observation = LocalObservation(
+            num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
+        )
         self.prev_distance = np.zeros((0, self.n_agents))  # [B, N] before the last step
         self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state
 
@@ -214,15 +237,25 @@ class UAV(TargetScenario):
     def observation(self, world: World) -> np.ndarray:
         pos = world.agent_pos  # [B, N, 3]
         num_envs, n_agents = world.num_envs, self.n_agents
+        obstacles = world.pos[:, self.obstacle_idx, :]  # [B, M, 3]
+        local = self.local_observation
+        if local.is_full:
+            others = pos[:, self._others, :]  # [B, N, N-1, 3]
+            obstacles = np.broadcast_to(
+                obstacles[:, None], (num_envs, n_agents, self.n_obstacles, 3)
+            )
+        else:
+            # the same slots as navigation's, filled with absolute positions
+            agent_slots = local.agent_slots(without_self(pairwise_distances(pos, pos)))
+            others = agent_slots.relabel(self._others).gather(pos)  # [B, N, S_a, 3]
+            obstacle_slots = local.landmark_slots(pairwise_distances(pos, obstacles))
+            obstacles = obstacle_slots.gather(obstacles)  # [B, N, S_o, 3]
         parts = [
             pos,
             world.agent_vel,
             world.pos[:, self.target_slice],
-            pos[:, self._others, :].reshape(num_envs, n_agents, -1),
-            np.broadcast_to(
-                world.pos[:, None, self.obstacle_idx, :].reshape(num_envs, 1, -1),
-                (num_envs, n_agents, 3 * self.n_obstacles),
-            ),
+            others.reshape(num_envs, n_agents, -1),
+            obstacles.reshape(num_envs, n_agents, -1),
         ]
         return np.concatenate(parts, axis=-1)
 
