@@ -1,6 +1,7 @@
 """Env throughput: our batched particle world against mpe2's simple_spread_v4.
 
-Prints env-steps/s and agent-steps/s (medians of repeated timed runs) of
+Without ``--overhead``, prints env-steps/s and agent-steps/s (medians of repeated
+timed runs) of
 
 * ours through the TorchRL interface (``ParticleEnv.step_and_maybe_reset``) for
   ``B ∈ {1, 16, 256, 1024}`` worlds and ``N ∈ {3, 10, 50}`` agents,
@@ -13,7 +14,16 @@ API at the same ``N``, then the peak memory of ours at ``B=1024, N=50`` (measure
 a fresh process). Targets: ``B=256, N=3`` at least 100× mpe2's parallel API; our
 PettingZoo adapter at ``B=1`` no slower than mpe2; peak memory under 1 GiB.
 
+With ``--overhead``, prints instead what the TorchRL interface costs on top of the
+physics at ``B=256`` worlds, per step in ms (medians of interleaved repeats): the
+physics alone (``ParticleSimulator.step``), the full env through
+``step_and_maybe_reset`` (what TorchRL's collectors call), with the constraints
+computed and without (``ParticleEnv(..., constraints=False)``), and a do-nothing
+``EnvBase`` with the same specs (TorchRL's own cost per step). Targets, on the env
+without constraints: env/physics at most 2.5× at ``N=3`` and 1.5× at ``N=50``.
+
     python benchmarks/env_throughput.py [--seconds 1.0] [--repeats 3]
+    python benchmarks/env_throughput.py --overhead [--seconds 0.3] [--repeats 7]
 """
 
 from __future__ import annotations
@@ -32,9 +42,12 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from timing import markdown_table, rate  # noqa: E402
+from tensordict import TensorDict, TensorDictBase  # noqa: E402
+from timing import interleaved_rates, markdown_table, rate  # noqa: E402
+from torchrl.envs import EnvBase  # noqa: E402
 
 from torchrl_safe_marl.envs import ParticleEnv, parallel_env  # noqa: E402
+from torchrl_safe_marl.envs.simulator import ParticleSimulator  # noqa: E402
 
 BATCH_SIZES = (1, 16, 256, 1024)
 AGENT_COUNTS = (3, 10, 50)
@@ -127,14 +140,148 @@ def peak_memory(num_envs: int, n_agents: int) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+OVERHEAD_CASES = (("navigation", 3), ("navigation", 10), ("navigation", 50), ("uav", 50))
+OVERHEAD_TARGETS = {3: 2.5, 50: 1.5}  # N → the most env/physics may be, without constraints
+
+
+class DoNothingEnv(EnvBase):
+    """An :class:`EnvBase` with another env's specs whose steps compute nothing.
+
+    ``_step`` and ``_reset`` put prebuilt tensors into new tensordicts (the least an
+    env hands out), truncating the episodes every ``max_steps`` steps like the env, so
+    that ``step_and_maybe_reset`` takes the same paths: what is left is TorchRL's cost.
+    """
+
+    batch_locked = True
+
+    def __init__(self, like: ParticleEnv) -> None:
+        super().__init__(batch_size=like.batch_size, device=like.device)
+        self.observation_spec = like.full_observation_spec.clone()
+        self.action_spec = like.full_action_spec.clone()
+        self.reward_spec = like.full_reward_spec.clone()
+        self.done_spec = like.full_done_spec.clone()
+        self.max_steps = like.simulator.max_steps
+        self._steps = 0
+        self._reset_td = like.full_observation_spec.zero().update(like.full_done_spec.zero())
+        self._next_td = self._reset_td.clone().update(like.full_reward_spec.zero())
+        self._last_td = self._next_td.clone()  # the step that ends the episodes
+        for key in like.done_keys:
+            if key[-1] != "terminated":
+                self._last_td[key] = torch.ones_like(self._last_td[key])
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._steps = 0
+        return _new_tensordicts(self._reset_td)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._steps += 1
+        return _new_tensordicts(self._last_td if self._steps >= self.max_steps else self._next_td)
+
+    def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict  # as ParticleEnv's: every key already has its spec's shape
+
+    def _set_seed(self, seed: int | None) -> None:
+        pass
+
+
+def _new_tensordicts(td: TensorDictBase) -> TensorDict:
+    """New (nested) tensordicts over ``td``'s tensors, built without checks as envs do."""
+    entries = {
+        key: _new_tensordicts(value) if isinstance(value, TensorDictBase) else value
+        for key, value in td.items()
+    }
+    return TensorDict._new_unsafe(entries, batch_size=td.batch_size, device=td.device)
+
+
+def env_stepper(env: EnvBase, action: torch.Tensor) -> Callable[[], None]:
+    """One ``step_and_maybe_reset`` per call, continuing from the last, as a collector does."""
+    state = {"td": env.reset()}
+
+    def step() -> None:
+        td = state["td"]
+        td["agents", "action"] = action
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return step
+
+
+def overhead_row(
+    scenario: str, n_agents: int, num_envs: int, seconds: float, repeats: int
+) -> list[tuple]:
+    """Physics, env (constraints on and off) and do-nothing env ms per step, interleaved."""
+    simulator = ParticleSimulator(scenario, num_envs, seed=0, n_agents=n_agents)
+    simulator.reset()
+    envs = {
+        flag: ParticleEnv(scenario, num_envs=num_envs, n_agents=n_agents, seed=0, constraints=flag)
+        for flag in (True, False)
+    }
+    action = envs[True].full_action_spec["agents", "action"].rand()  # [B, N, A]
+    numpy_action = action.numpy().astype(np.float64)
+    steps = {
+        "physics": lambda: simulator.step(numpy_action),
+        "env": env_stepper(envs[True], action),
+        "env, no constraints": env_stepper(envs[False], action),
+        "do-nothing": env_stepper(DoNothingEnv(envs[True]), action),
+        "do-nothing, no constraints": env_stepper(DoNothingEnv(envs[False]), action),
+    }
+    ms = {name: 1e3 / r for name, r in interleaved_rates(steps, seconds, repeats).items()}
+    rows = []
+    for constraints, suffix in ((False, ", no constraints"), (True, "")):
+        ratio = ms["env" + suffix] / ms["physics"]
+        target = OVERHEAD_TARGETS.get(n_agents) if not constraints else None
+        verdict = "" if target is None else ("PASS" if ratio <= target else "MISS")
+        rows.append(
+            (
+                scenario,
+                n_agents,
+                num_envs,
+                "on" if constraints else "off",
+                ms["physics"],
+                ms["env" + suffix],
+                ms["do-nothing" + suffix],
+                f"{ratio:.2f}×",
+                "" if target is None else f"≤ {target}×",
+                verdict,
+            )
+        )
+    return rows
+
+
+def overhead(seconds: float, repeats: int) -> None:
+    rows = []
+    for scenario, n_agents in OVERHEAD_CASES:
+        rows += overhead_row(scenario, n_agents, 256, seconds, repeats)
+    header = (
+        "scenario",
+        "N",
+        "B",
+        "constraints",
+        "physics ms",
+        "env ms",
+        "do-nothing EnvBase ms",
+        "env / physics",
+        "target",
+        "",
+    )
+    print(markdown_table(header, rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="length of one timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per cell (median)")
     parser.add_argument("--mpe2-max-agents", type=int, default=50, help="skip mpe2 above this N")
+    parser.add_argument(
+        "--overhead",
+        action="store_true",
+        help="print the TorchRL interface's cost against the physics instead",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     np.random.seed(0)
+    if args.overhead:
+        overhead(args.seconds, args.repeats)
+        return
 
     rows, reference = [], {}
     for n_agents in AGENT_COUNTS:

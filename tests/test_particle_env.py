@@ -148,3 +148,84 @@ def test_info_reports_coverage_distance_for_every_agent() -> None:
     expected = np.linalg.norm(position[:, :, None] - landmarks[:, :1], axis=-1).min(1).sum(-1)
     np.testing.assert_allclose(distance[:, 0, 0].numpy(), expected, rtol=1e-5)
     assert (distance == distance[:, :1]).all()
+
+
+@pytest.mark.parametrize("scenario", ["navigation", "uav"])
+def test_env_without_constraints_passes_check_env_specs(scenario: str) -> None:
+    check_env_specs(ParticleEnv(scenario, num_envs=4, seed=0, constraints=False))
+
+
+@pytest.mark.parametrize("scenario", ["navigation", "uav"])
+def test_env_without_constraints_has_no_constraint_keys(scenario: str) -> None:
+    def constraint_keys(keys) -> set:
+        return {key for key in keys if isinstance(key, tuple) and key[-1].startswith("constraint")}
+
+    env = ParticleEnv(scenario, num_envs=4, seed=0, constraints=False)
+    assert not constraint_keys(env.observation_spec.keys(True, True))
+    assert not constraint_keys(env.rollout(3).keys(True, True))
+    with_constraints = ParticleEnv(scenario, num_envs=4, seed=0)
+    assert {("agents", "constraint"), ("agents", "constraint_partner")} <= constraint_keys(
+        with_constraints.observation_spec.keys(True, True)
+    )
+
+
+def test_env_without_constraints_never_computes_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    env = ParticleEnv("navigation", num_envs=4, max_steps=3, seed=0, constraints=False)
+
+    def fail(world):
+        raise AssertionError("constraints computed")
+
+    monkeypatch.setattr(env.scenario, "constraints", fail)
+    env.rollout(7, break_when_any_done=False)  # steps and resets
+
+
+@pytest.mark.parametrize(
+    ("scenario", "action_format"),
+    [("navigation", "force"), ("navigation", "mpe"), ("uav", "force")],
+)
+def test_env_without_constraints_gives_the_same_episodes(scenario: str, action_format: str) -> None:
+    """Same seed and actions, across a reset: every key but the constraints agrees."""
+
+    def rollout(constraints: bool):
+        env = ParticleEnv(
+            scenario,
+            num_envs=4,
+            max_steps=10,
+            seed=3,
+            action_format=action_format,
+            constraints=constraints,
+        )
+        torch.manual_seed(0)
+        return env.rollout(25, break_when_any_done=False)
+
+    with_constraints, without = rollout(True), rollout(False)
+    keys = set(without.keys(True, True))
+    assert keys == {
+        key
+        for key in with_constraints.keys(True, True)
+        if not (isinstance(key, tuple) and key[-1].startswith("constraint"))
+    }
+    for key in keys:
+        torch.testing.assert_close(
+            without[key], with_constraints[key], rtol=0, atol=0, msg=str(key)
+        )
+    assert without["next", "truncated"].any()  # the episodes were reset
+
+
+def test_make_env_passes_constraints_off() -> None:
+    env = make_env({"scenario": "navigation", "num_envs": 2, "constraints": False})
+    assert ("agents", "constraint") not in env.observation_spec.keys(True)
+
+
+def test_step_outputs_are_not_overwritten_by_later_steps() -> None:
+    """Collectors keep every step's tensordict: each step's values are new tensors."""
+    env = ParticleEnv("navigation", num_envs=4, max_steps=3, seed=0)
+    td = env.reset()
+    kept, copies = [], []
+    for _ in range(5):
+        td["agents", "action"] = env.full_action_spec["agents", "action"].rand()
+        step, td = env.step_and_maybe_reset(td)
+        kept.append(step)
+        copies.append(step.clone())
+    for step, copy in zip(kept, copies):
+        assert (step == copy).all()

@@ -37,6 +37,13 @@ def test_infos_carry_constraint_values() -> None:
     assert infos["agent_0"]["constraint_jacobian"].shape == (2, 2)
 
 
+def test_infos_without_constraints_hold_only_the_metrics() -> None:
+    env = parallel_env("navigation", n_agents=4, constraints=False)
+    _, infos = env.reset(seed=0)
+    assert set(infos["agent_0"]) == {"collisions", "distance", "success"}
+    parallel_api_test(env, num_cycles=30)
+
+
 def test_missing_action_raises_naming_the_agent() -> None:
     env = parallel_env("navigation", n_agents=2)
     env.reset(seed=0)

@@ -7,14 +7,24 @@ from typing import Any
 
 from torchrl_safe_marl.envs.torchrl import ParticleEnv
 
-ENV_KEYS = ("scenario", "num_envs", "max_steps", "seed", "action_format", "group_map", "device")
+ENV_KEYS = (
+    "scenario",
+    "num_envs",
+    "max_steps",
+    "seed",
+    "action_format",
+    "group_map",
+    "device",
+    "constraints",
+)
 
 
 def make_env(cfg: Mapping[str, Any], **overrides: Any) -> ParticleEnv:
     """A :class:`ParticleEnv` from a flat config.
 
-    The keys :data:`ENV_KEYS` configure the env; every other key is a parameter of
-    the scenario (``n_agents``, ``n_obstacles``, …). ``overrides`` take precedence
+    The keys :data:`ENV_KEYS` configure the env (``constraints: false`` leaves the
+    constraint keys out, for runs that read none of them); every other key is a
+    parameter of the scenario (``n_agents``, ``n_obstacles``, …). ``overrides`` take precedence
     (e.g. ``num_envs`` for an evaluation env).
 
     Examples:

@@ -4,7 +4,8 @@ Agents are named after their group and their index in it (``agent_0``, ``agent_1
 …; ``pursuer_0``, ``evader_0`` in ``tag``), so that TorchRL's ``PettingZooWrapper``
 groups them as it groups mpe2's agents. Each agent's ``info`` holds its constraint
 values (``"constraint"``), their analytic jacobian where the scenario has one
-(``"constraint_jacobian"``), and the scenario's per-step metrics.
+(``"constraint_jacobian"``), and the scenario's per-step metrics; with
+``constraints=False`` the constraints are neither computed nor in the infos.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ class ParticleParallelEnv(ParallelEnv):
         max_steps: episode length (truncation), 25 by default.
         render_mode: ``None`` or ``"rgb_array"``.
         action_format: ``"force"`` or ``"mpe"``, see :class:`ParticleSimulator`.
+        constraints: compute the constraints every step and put them in the infos.
         **scenario_kwargs: scenario parameters.
 
     Examples:
@@ -57,6 +59,7 @@ class ParticleParallelEnv(ParallelEnv):
         max_steps: int = 25,
         render_mode: str | None = None,
         action_format: str = "force",
+        constraints: bool = True,
         **scenario_kwargs,
     ) -> None:
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -67,6 +70,7 @@ class ParticleParallelEnv(ParallelEnv):
             scenario, 1, max_steps, None, action_format, **scenario_kwargs
         )
         self.render_mode = render_mode
+        self.with_constraints = bool(constraints)
         self.metadata = {**self.metadata, "name": f"particle_{self.simulator.scenario.name}"}
         self.possible_agents = agent_names(
             self.simulator.scenario.groups(), self.simulator.n_agents
@@ -74,7 +78,7 @@ class ParticleParallelEnv(ParallelEnv):
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self.simulator.reset()
-        self._last = self.simulator.observe()
+        self._last = self.simulator.observe(constraints=self.with_constraints)
 
     @property
     def scenario(self) -> Scenario:
@@ -106,7 +110,7 @@ class ParticleParallelEnv(ParallelEnv):
             self.simulator.seed(seed)
         self.simulator.reset()
         self.agents = self.possible_agents[:]
-        self._last = self.simulator.observe()
+        self._last = self.simulator.observe(constraints=self.with_constraints)
         return self._observations(self._last), self._infos(self._last)
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
@@ -127,7 +131,7 @@ class ParticleParallelEnv(ParallelEnv):
                 )
             action[0, self._index[name]] = value
         reward, terminated, truncated = self.simulator.step(action)
-        self._last = self.simulator.observe()
+        self._last = self.simulator.observe(constraints=self.with_constraints)
         observations = self._observations(self._last)
         infos = self._infos(self._last)
         rewards = {name: float(reward[0, self._index[name]]) for name in self.agents}
@@ -155,9 +159,11 @@ class ParticleParallelEnv(ParallelEnv):
         for name in self.agents:
             i = self._index[name]
             info = {key: float(value[0, i]) for key, value in obs.info.items()}
-            info["constraint"] = obs.constraints.value[0, i].astype(np.float32)
-            if obs.constraints.jacobian is not None:
-                info["constraint_jacobian"] = obs.constraints.jacobian[0, i].astype(np.float32)
+            if obs.constraints is not None:
+                info["constraint"] = obs.constraints.value[0, i].astype(np.float32)
+                if obs.constraints.jacobian is not None:
+                    jacobian = obs.constraints.jacobian[0, i]
+                    info["constraint_jacobian"] = jacobian.astype(np.float32)
             infos[name] = info
         return infos
 

@@ -19,12 +19,16 @@ ACTION_FORMATS = ("force", "mpe")
 
 @dataclass
 class Observation:
-    """What the agents and the safety layer see, each ``[B, N, …]``."""
+    """What the agents and the safety layer see, each ``[B, N, …]``.
+
+    ``constraints`` is ``None`` when they were not asked for
+    (:meth:`ParticleSimulator.observe` with ``constraints=False``).
+    """
 
     observation: np.ndarray
     position: np.ndarray
     velocity: np.ndarray
-    constraints: Constraints
+    constraints: Constraints | None
     info: dict[str, np.ndarray]
 
 
@@ -129,10 +133,26 @@ class ParticleSimulator:
         truncated = (self.steps >= self.max_steps) & ~terminated
         return reward, terminated, truncated
 
-    def observe(self) -> Observation:
-        """Observations, positions, constraints and metrics of the current state."""
+    def observe(self, constraints: bool = True) -> Observation:
+        """Observations, positions, constraints and metrics of the current state.
+
+        Args:
+            constraints: compute the scenario's constraints (with their jacobians);
+                ``False`` skips them, and :attr:`Observation.constraints` is ``None``.
+        """
         world, scenario = self.world, self.scenario
-        constraints = scenario.constraints(world)
+        computed = self.constraints() if constraints else None
+        return Observation(
+            observation=scenario.observation(world),
+            position=world.agent_pos.copy(),
+            velocity=world.agent_vel.copy(),
+            constraints=computed,
+            info=scenario.info(world),
+        )
+
+    def constraints(self) -> Constraints:
+        """The scenario's constraints of the current state, jacobians in the env's action."""
+        constraints = self.scenario.constraints(self.world)
         if constraints.jacobian is not None and self.action_format == "mpe":
             # ∂u/∂a for u_d = a_{2d+2} − a_{2d+1}: the jacobian in the 2·D+1 action.
             jacobian = np.zeros((*constraints.jacobian.shape[:-1], self.action_dim))
@@ -141,10 +161,4 @@ class ParticleSimulator:
             constraints = Constraints(
                 constraints.value, jacobian, constraints.partner, constraints.force_jacobian
             )
-        return Observation(
-            observation=scenario.observation(world),
-            position=world.agent_pos.copy(),
-            velocity=world.agent_vel.copy(),
-            constraints=constraints,
-            info=scenario.info(world),
-        )
+        return constraints

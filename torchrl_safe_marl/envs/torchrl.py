@@ -19,11 +19,18 @@ key                                        shape            meaning
 ``"done"``, ``"terminated"``, ``"truncated"``  ``[B, 1]``    episode flags (also per group)
 =========================================  ===============  ====================================
 
+The constraint keys (``constraint``, ``constraint_partner`` and the jacobians) are
+there when the env is built with ``constraints=True`` (the default); with
+``constraints=False`` they are absent from the specs and the constraints are never
+computed, for runs that do not read them (no safety layer, no cost).
+
 Episodes that end are reset by TorchRL's usual ``_reset`` mechanism (collectors and
 ``rollout`` do it), one world at a time, leaving the others untouched.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import torch
@@ -31,10 +38,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_safe_marl.envs.scenarios import Scenario
+from torchrl_safe_marl.envs.scenarios import Constraints, Scenario
 from torchrl_safe_marl.envs.simulator import Observation, ParticleSimulator
 
 GROUP_MAPS = ("teams", "all_in_one")
+DONE_KEYS = ("done", "terminated", "truncated")
 
 
 class ParticleEnv(EnvBase):
@@ -51,6 +59,10 @@ class ParticleEnv(EnvBase):
             cooperative scenarios; pursuers and evaders in ``"tag"``);
             ``"all_in_one"`` — every agent in the group ``"agents"``.
         device: torch device of the tensordicts.
+        constraints: compute the scenario's constraints every step and publish them
+            (``constraint``, ``constraint_partner``, ``constraint_jacobian`` …);
+            ``False`` leaves them out of the specs and skips their computation, for
+            runs that read none of them (no safety layer, no constraint cost).
         **scenario_kwargs: scenario parameters (``n_agents=5``, ``n_obstacles=…``).
 
     Examples:
@@ -72,6 +84,7 @@ class ParticleEnv(EnvBase):
         action_format: str = "force",
         group_map: str = "teams",
         device: torch.device | str = "cpu",
+        constraints: bool = True,
         **scenario_kwargs,
     ) -> None:
         self.simulator = ParticleSimulator(
@@ -84,6 +97,12 @@ class ParticleEnv(EnvBase):
         self.group_map = (
             self.scenario.groups() if group_map == "teams" else {"agents": slice(0, n_agents)}
         )
+        self.with_constraints = bool(constraints)
+        # each group's agent slice and tensordict batch size [B, n_group]
+        self._group_shapes = {
+            group: torch.Size([num_envs, len(range(n_agents)[agents])])
+            for group, agents in self.group_map.items()
+        }
         self._make_specs()
         self.simulator.reset()
 
@@ -118,23 +137,18 @@ class ParticleEnv(EnvBase):
 
     # ---- specs -----------------------------------------------------------------------
     def _make_specs(self) -> None:
-        sample = self.simulator.observe()
+        sample = self.simulator.observe(constraints=self.with_constraints)
         num_envs, device = self.num_envs, self.device
         low, high = self.simulator.action_bounds
         action_dim = self.simulator.action_dim
         observation, action, reward, done = {}, {}, {}, {}
-        for group, agents in self.group_map.items():
-            n_group = len(range(self.n_agents)[agents])
-            shape = (num_envs, n_group)
-            n_constraints = sample.constraints.value.shape[-1]
+        for group, shape in self._group_shapes.items():
 
             def unbounded(*tail: int, dtype: torch.dtype = torch.float32, shape=shape):
                 return Unbounded(shape=(*shape, *tail), dtype=dtype, device=device)
 
             group_obs = {
                 "observation": unbounded(sample.observation.shape[-1]),
-                "constraint": unbounded(n_constraints),
-                "constraint_partner": unbounded(n_constraints, dtype=torch.int64),
                 "position": unbounded(self.scenario.dim_p),
                 "velocity": unbounded(self.scenario.dim_p),
                 "info": Composite(
@@ -143,12 +157,9 @@ class ParticleEnv(EnvBase):
                     device=device,
                 ),
             }
-            if sample.constraints.jacobian is not None:
-                group_obs["constraint_jacobian"] = unbounded(n_constraints, action_dim)
-            if sample.constraints.force_jacobian is not None:
-                group_obs["constraint_force_jacobian"] = unbounded(
-                    n_constraints, self.scenario.dim_p
-                )
+            if sample.constraints is not None:
+                for key, (value, dtype) in _constraint_entries(sample.constraints).items():
+                    group_obs[key] = unbounded(*value.shape[2:], dtype=_TORCH_DTYPES[dtype])
             observation[group] = Composite(group_obs, shape=shape, device=device)
             action[group] = Composite(
                 {"action": Bounded(low, high, shape=(*shape, action_dim), device=device)},
@@ -157,14 +168,11 @@ class ParticleEnv(EnvBase):
             )
             reward[group] = Composite({"reward": unbounded(1)}, shape=shape, device=device)
             done[group] = Composite(
-                {
-                    key: _done_spec((*shape, 1), device)
-                    for key in ("done", "terminated", "truncated")
-                },
+                {key: _done_spec((*shape, 1), device) for key in DONE_KEYS},
                 shape=shape,
                 device=device,
             )
-        for key in ("done", "terminated", "truncated"):
+        for key in DONE_KEYS:
             done[key] = _done_spec((num_envs, 1), device)
         n_others = self.simulator.world.n_entities - self.n_agents
         observation["entity_position"] = Unbounded(
@@ -187,13 +195,15 @@ class ParticleEnv(EnvBase):
                 env_ids = np.flatnonzero(mask)
         self.simulator.reset(env_ids)
         not_done = np.zeros(self.num_envs, dtype=bool)
-        return self._build(self.simulator.observe(), None, not_done, not_done)
+        observation = self.simulator.observe(constraints=self.with_constraints)
+        return self._build(observation, None, not_done, not_done)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         parts = [tensordict.get((group, "action")) for group in self.group_map]
         action = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-        reward, terminated, truncated = self.simulator.step(action.detach().cpu().numpy())
-        return self._build(self.simulator.observe(), reward, terminated, truncated)
+        reward, terminated, truncated = self.simulator.step(action.numpy(force=True))
+        observation = self.simulator.observe(constraints=self.with_constraints)
+        return self._build(observation, reward, terminated, truncated)
 
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # EnvBase reshapes each reward to its spec and fills in missing done keys here;
@@ -224,46 +234,70 @@ class ParticleEnv(EnvBase):
         terminated: np.ndarray,
         truncated: np.ndarray,
     ) -> TensorDict:
-        device, num_envs = self.device, self.num_envs
-        on_cpu = torch.device(device).type == "cpu"
-
-        def tensor(array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
-            # one numpy pass converts and lays out; from_numpy then shares that buffer
-            converted = torch.from_numpy(np.asarray(array, dtype=dtype, order="C"))
-            return converted if on_cpu else converted.to(device)
-
-        root_flags = {
-            "done": tensor((terminated | truncated)[:, None], np.bool_),
-            "terminated": tensor(terminated[:, None], np.bool_),
-            "truncated": tensor(truncated[:, None], np.bool_),
+        # Every value is built with its spec's shape, dtype and device, so that the
+        # tensordicts skip their per-value checks (as TorchRL's GymLikeEnv). Every step
+        # gets new arrays: collectors keep the tensordicts of earlier steps.
+        device = self.device
+        convert = _to_cpu_tensor if device.type == "cpu" else functools.partial(_to_tensor, device)
+        flags = np.empty((len(DONE_KEYS), self.num_envs, 1), dtype=bool)  # [3, B, 1]
+        np.logical_or(terminated, truncated, out=flags[0, :, 0])
+        flags[1, :, 0] = terminated
+        flags[2, :, 0] = truncated
+        source: dict[str, torch.Tensor | TensorDict] = {
+            key: convert(flag, np.bool_) for key, flag in zip(DONE_KEYS, flags)
         }
-        source: dict[str, torch.Tensor | TensorDict] = dict(root_flags)
-        source["entity_position"] = tensor(self.simulator.world.pos[:, self.n_agents :])
+        source["entity_position"] = convert(self.simulator.world.pos[:, self.n_agents :])
+        arrays = {
+            "observation": (obs.observation, np.float32),
+            "position": (obs.position, np.float32),
+            "velocity": (obs.velocity, np.float32),
+        }
+        if obs.constraints is not None:
+            arrays.update(_constraint_entries(obs.constraints))
         for group, agents in self.group_map.items():
-            shape = torch.Size([num_envs, len(range(self.n_agents)[agents])])
-            info = {name: tensor(value[:, agents, None]) for name, value in obs.info.items()}
+            shape = self._group_shapes[group]
             group_td = {
-                "observation": tensor(obs.observation[:, agents]),
-                "constraint": tensor(obs.constraints.value[:, agents]),
-                "constraint_partner": tensor(obs.constraints.partner[:, agents], np.int64),
-                "position": tensor(obs.position[:, agents]),
-                "velocity": tensor(obs.velocity[:, agents]),
-                # every value is built here with its spec's shape, dtype and device, so
-                # the tensordicts skip their per-value checks (as TorchRL's GymLikeEnv)
-                "info": TensorDict._new_unsafe(info, batch_size=shape, device=device),
+                key: convert(value[:, agents], dtype) for key, (value, dtype) in arrays.items()
             }
-            if obs.constraints.jacobian is not None:
-                group_td["constraint_jacobian"] = tensor(obs.constraints.jacobian[:, agents])
-            if obs.constraints.force_jacobian is not None:
-                group_td["constraint_force_jacobian"] = tensor(
-                    obs.constraints.force_jacobian[:, agents]
-                )
+            info = {name: convert(value[:, agents, None]) for name, value in obs.info.items()}
+            group_td["info"] = TensorDict._new_unsafe(info, batch_size=shape, device=device)
             if reward is not None:
-                group_td["reward"] = tensor(reward[:, agents, None])
-            for key, flag in root_flags.items():
-                group_td[key] = flag.unsqueeze(1).expand(*shape, 1)
+                group_td["reward"] = convert(reward[:, agents, None])
+            # the episode flags of every agent, [3, B, n, 1]
+            group_flags = np.empty((len(DONE_KEYS), *shape, 1), dtype=bool)
+            group_flags[...] = flags[:, :, None]
+            group_td.update(
+                (key, convert(flag, np.bool_)) for key, flag in zip(DONE_KEYS, group_flags)
+            )
             source[group] = TensorDict._new_unsafe(group_td, batch_size=shape, device=device)
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=device)
+
+
+def _to_cpu_tensor(array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
+    """A new tensor of ``array``'s values: one numpy pass converts and lays out, and
+    ``from_numpy`` shares the result (a copy is made unless ``array`` already has
+    ``dtype`` and a C layout, as the arrays of one step do that are made for it)."""
+    return torch.from_numpy(np.asarray(array, dtype=dtype, order="C"))
+
+
+def _to_tensor(device: torch.device, array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
+    return _to_cpu_tensor(array, dtype).to(device)
+
+
+_TORCH_DTYPES = {np.float32: torch.float32, np.int64: torch.int64}
+
+
+def _constraint_entries(constraints: Constraints) -> dict[str, tuple[np.ndarray, type]]:
+    """The constraint keys of a group and their values ``[B, N, …]`` with their dtypes."""
+    entries = {
+        "constraint": (constraints.value, np.float32),
+        "constraint_partner": (constraints.partner, np.int64),
+    }
+    if constraints.jacobian is not None:
+        entries["constraint_jacobian"] = (constraints.jacobian, np.float32)
+    if constraints.force_jacobian is not None:
+        entries["constraint_force_jacobian"] = (constraints.force_jacobian, np.float32)
+    return entries
 
 
 def _done_spec(shape: tuple[int, ...], device: torch.device | str) -> Categorical:
