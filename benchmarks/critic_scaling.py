@@ -17,20 +17,34 @@ observation size ``--fixed-obs`` (18, the size at ``N = 3``), which shows that t
 KNN parameter count does not depend on ``N``. Target: with the fixed observation
 size, the KNN parameter count is the same for every ``N`` with ``K = 3``.
 
+With ``--update``, prints instead the time of one whole MADDPG update of the
+training command ``train env.n_agents=N critic=knn critic.k=K`` (``--n-agents`` 50,
+``--k`` 3, ``--override`` for further config overrides): the loss, actors and critics
+built by ``training/builders.py`` from ``conf/``, and ``training/update.py``'s
+``gradient_step`` (loss, backward, clipping, both Adam steps, soft target update) on
+a fixed minibatch of ``--batch-size`` transitions of random-action episodes of the
+env (wall and CPU time, median of ``--repeats`` updates after one warm-up), with
+the number of neighbour searches (``KNNCritic.neighbours`` calls) in one update.
+
     python benchmarks/critic_scaling.py [--seconds 0.5] [--repeats 3] [--batch-size 1024]
         [--fixed-obs 18] [--max-centralized-agents 50]
+    python benchmarks/critic_scaling.py --update [--n-agents 50] [--k 3] [--repeats 3]
+        [--batch-size 1024] [--override algo.others_actions=policy ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from unittest import mock
 
 import torch
+from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
@@ -38,7 +52,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from timing import interleaved_rates, markdown_table  # noqa: E402
 
 from torchrl_safe_marl.envs import ParticleEnv  # noqa: E402
-from torchrl_safe_marl.modules import make_critic  # noqa: E402
+from torchrl_safe_marl.modules import KNNCritic, make_critic  # noqa: E402
+from torchrl_safe_marl.training import builders  # noqa: E402
+from torchrl_safe_marl.training.update import gradient_step  # noqa: E402
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
 
 AGENT_COUNTS = (3, 10, 25, 50)
 MAX_K = 3
@@ -106,6 +124,75 @@ def forward_backward(
     return step
 
 
+def update_step(overrides: list[str], batch_size: int, seed: int = 0) -> Callable[[], None]:
+    """One MADDPG update of the training run that ``overrides`` configure, on a fixed minibatch."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=["logger=none", *overrides])
+    torch.manual_seed(seed)
+    env = builders.build_env(cfg, seed=seed)
+    group = builders.agents_of(env).group
+    actor = builders.build_actor(cfg, env)
+    loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
+    optimizers = builders.build_optimizers(cfg, loss)
+    with torch.no_grad():
+        episodes = env.rollout(cfg.env.max_steps, break_when_any_done=False)  # random actions
+    transitions = builders.replay_transitions(episodes, builders.replay_keys(env), group)
+    if transitions.numel() < batch_size:
+        raise SystemExit(
+            f"--batch-size {batch_size} is more than the {transitions.numel()} frames of one "
+            "episode of every world; raise env.num_envs with --override"
+        )
+    generator = torch.Generator().manual_seed(seed)
+    batch = transitions[torch.randperm(transitions.numel(), generator=generator)[:batch_size]]
+
+    def step() -> None:
+        gradient_step(loss, optimizers, target_updater, batch.clone(), cfg.algo.max_grad_norm)
+
+    return step
+
+
+def searches_per_call(step: Callable[[], None]) -> int:
+    """How many times ``step`` calls ``KNNCritic.neighbours``, the neighbour search."""
+    with mock.patch.object(
+        KNNCritic, "neighbours", autospec=True, side_effect=KNNCritic.neighbours
+    ) as search:
+        step()
+    return search.call_count
+
+
+def update_main(args: argparse.Namespace) -> None:
+    """``--update``: the time of one MADDPG update with the KNN critic."""
+    overrides = [f"env.n_agents={args.n_agents}", "critic=knn", f"critic.k={args.k}"]
+    overrides += args.override
+    step = update_step(overrides, args.batch_size)
+    searches = searches_per_call(step)  # also the warm-up
+    wall, cpu = [], []
+    for _ in range(args.repeats):
+        wall_start, cpu_start = time.perf_counter(), time.process_time()
+        step()
+        wall.append(time.perf_counter() - wall_start)
+        cpu.append(time.process_time() - cpu_start)
+    print(
+        f"{' '.join(overrides)}: batch {args.batch_size}, torch threads "
+        f"{torch.get_num_threads()}, median of {args.repeats} updates; CPU time is this "
+        "process's alone (wall time includes waiting for a core on a loaded machine)\n"
+    )
+    print(
+        markdown_table(
+            ("N", "K", "update wall ms", "update CPU ms", "neighbour searches per update"),
+            [
+                (
+                    args.n_agents,
+                    args.k,
+                    1000.0 * statistics.median(wall),
+                    1000.0 * statistics.median(cpu),
+                    searches,
+                )
+            ],
+        )
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed run")
@@ -118,9 +205,20 @@ def main() -> None:
         default=50,
         help="skip the centralized critic above this N (its input at N=50 is ~3 GB)",
     )
+    parser.add_argument(
+        "--update", action="store_true", help="time one MADDPG update with the KNN critic instead"
+    )
+    parser.add_argument("--n-agents", type=int, default=50, help="N of --update")
+    parser.add_argument("--k", type=int, default=3, help="K of --update")
+    parser.add_argument(
+        "--override", nargs="*", default=[], help="further config overrides of --update"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
+    if args.update:
+        update_main(args)
+        return
 
     cells = []
     for n_agents in AGENT_COUNTS:

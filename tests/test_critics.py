@@ -12,6 +12,7 @@ from torchrl_safe_marl.modules import (
     KNNCritic,
     make_critic,
 )
+from torchrl_safe_marl.modules.critics import _align_leading
 
 N_OBS, N_ACT = 6, 2
 VALUE = ("agents", "state_action_value")
@@ -202,3 +203,134 @@ def test_knn_with_unusable_k_raises_naming_k_and_n(k):
 def test_make_critic_unknown_kind_lists_known_kinds():
     with pytest.raises(ValueError, match="centralized.*independent.*knn"):
         make_critic("attention", N_OBS, N_ACT, 3)
+
+
+def _replay_batch(n_agents: int, batch: int = 8, seed: int = 0) -> TensorDict:
+    """A replay minibatch (x, a, r, x') with positions at x and x'."""
+    data = _batch(n_agents, batch, seed)
+    following = _batch(n_agents, batch, seed + 1)["agents"].exclude("action")
+    following["reward"] = torch.randn(batch, n_agents, 1)
+    data["next"] = TensorDict(
+        {
+            "agents": following,
+            "done": torch.zeros(batch, 1, dtype=torch.bool),
+            "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+        },
+        batch_size=[batch],
+    )
+    return data
+
+
+class _PerCallSearchKNNCritic(KNNCritic):
+    """The KNN critic as it was before the loss shared its neighbours: a search per call.
+
+    It broadcasts the positions to the actions, searches them with a full sort and
+    offers the loss no ``find_neighbours``, so that every critic call searches.
+    """
+
+    find_neighbours = None
+
+    def _value(self, tensordict, observation, action, own_action):
+        if self.position_slice is not None:
+            position = observation[..., self.position_slice[0] : self.position_slice[1]]
+        else:
+            position = _align_leading(tensordict.get(self.position_key), action)
+        distance = (position.unsqueeze(-2) - position.unsqueeze(-3)).pow(2).sum(-1)
+        distance = distance.masked_fill(torch.eye(position.shape[-2], dtype=torch.bool), torch.inf)
+        index = distance.argsort(dim=-1, stable=True)[..., : self.k]  # [*, N, k]
+        features = torch.cat([observation, action], -1)
+        n_agents, n_features = features.shape[-2:]
+        pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)
+        neighbour_features = pool.gather(-2, index.unsqueeze(-1).expand(*index.shape, n_features))
+        own = features if own_action is None else torch.cat([observation, own_action], -1)
+        return self.net(torch.cat([own, neighbour_features.flatten(-2)], -1))
+
+
+def _update(critic: KNNCritic, data: TensorDict, **loss_kwargs) -> dict[str, torch.Tensor]:
+    """The losses of one MADDPG update and the gradients of every parameter."""
+    from torchrl.objectives import ValueEstimators
+
+    from torchrl_safe_marl.modules import make_actor
+    from torchrl_safe_marl.objectives import MADDPGLoss
+
+    torch.manual_seed(0)
+    actor = make_actor(N_OBS, N_ACT, critic.n_agents, write_preactivation=True)
+    loss = MADDPGLoss(actor, critic, policy_reg_coef=1e-3, **loss_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+    out = loss(data.clone())
+    (out["loss_actor"] + out["loss_value"]).backward()
+    grads = {
+        f"grad_{'.'.join(key)}": value.grad
+        for key, value in loss.named_parameters()
+        if value.grad is not None
+    }
+    assert grads
+    return {**out.to_dict(), **grads}
+
+
+@pytest.mark.filterwarnings("ignore:No target network updater")
+@pytest.mark.parametrize(
+    ("substitution", "others_actions", "position_slice"),
+    [
+        ("auto", "batch", None),
+        ("joint", "batch", None),
+        ("auto", "policy", None),
+        ("auto", "batch", (2, 4)),
+    ],
+)
+def test_loss_with_neighbours_found_once_equals_the_per_call_search(
+    substitution, others_actions, position_slice
+):
+    n_agents = 7
+    shared = KNNCritic(N_OBS, N_ACT, n_agents, k=3, position_slice=position_slice)
+    per_call = _PerCallSearchKNNCritic(N_OBS, N_ACT, n_agents, k=3, position_slice=position_slice)
+    per_call.load_state_dict(shared.state_dict())
+    data = _replay_batch(n_agents)
+    kwargs = {"substitution": substitution, "others_actions": others_actions}
+    expected = _update(per_call, data, **kwargs)
+    result = _update(shared, data, **kwargs)
+    assert result.keys() == expected.keys()
+    for name, value in expected.items():
+        assert torch.equal(result[name], value), name
+
+
+@pytest.mark.filterwarnings("ignore:No target network updater")
+@pytest.mark.parametrize(
+    ("substitution", "others_actions"), [("auto", "batch"), ("joint", "batch"), ("auto", "policy")]
+)
+def test_one_update_searches_the_neighbours_once_per_state(substitution, others_actions):
+    from unittest import mock
+
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=6, k=2)
+    data = _replay_batch(6)
+    with mock.patch.object(
+        KNNCritic, "neighbours", autospec=True, side_effect=KNNCritic.neighbours
+    ) as search:
+        _update(critic, data, substitution=substitution, others_actions=others_actions)
+    searched = [call.args[1] for call in search.call_args_list]  # the positions searched
+    assert len(searched) == 2
+    assert torch.equal(searched[0], data["agents", "position"])
+    assert torch.equal(searched[1], data["next", "agents", "position"])
+
+
+def test_knn_critic_reads_a_given_neighbour_index_instead_of_searching():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=5, k=2)
+    data = _batch(5)
+    farthest = critic.neighbours(-data["agents", "position"].flip(-2))  # any other valid index
+    assert not torch.equal(farthest, critic.find_neighbours(data))
+    given = data.clone()
+    given[critic.neighbour_index_key] = farthest
+    with torch.no_grad():
+        value = critic(given).get(VALUE)
+        features = torch.cat([data["agents", "observation"], data["agents", "action"]], -1)
+        rows = torch.arange(5).view(5, 1, 1)
+        inputs = torch.cat([features, features[rows, farthest].flatten(-2)], -1)
+        torch.testing.assert_close(value, critic.net(inputs))
+
+
+def test_knn_critic_alone_searches_the_neighbours_itself():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=5, k=2)
+    data = _batch(5)
+    given = data.clone()
+    given[critic.neighbour_index_key] = critic.find_neighbours(data)
+    assert torch.equal(critic(data.clone()).get(VALUE), critic(given).get(VALUE))

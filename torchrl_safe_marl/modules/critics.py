@@ -24,6 +24,14 @@ All critics share one tensordict interface, which is what
   :math:`\tilde a_i = \mu_i(o_i)`. Each critic evaluates it on ``N`` rows, one
   per agent, where the generic form (``N`` substituted joint actions, each
   evaluated for every agent) takes ``N x N``.
+- optional input ``neighbour_index_key`` of the k-nearest-neighbour critic
+  (default ``(group, "neighbour_index")``), not listed in ``in_keys``: the indices
+  ``[*, N, k]`` of each agent's ``k`` nearest agents, as
+  :meth:`KNNCritic.find_neighbours` returns them for the same tensordict. When
+  present the critic uses them instead of searching the positions itself, so that
+  a loss evaluating the critic several times on the same states (the online value,
+  the actor loss) searches once per state. A critic with a ``find_neighbours``
+  method declares this input by its ``neighbour_index_key`` attribute.
 """
 
 from __future__ import annotations
@@ -286,7 +294,10 @@ class KNNCritic(_MultiAgentCritic):
     does not depend on ``N``; with ``share_params=True`` (the default) neither does
     the parameter count, and the same critic can be evaluated for any ``N > k``.
     Neighbours are found for all agents at once with :func:`torch.topk` on the
-    pairwise distances and gathered in one batched call.
+    pairwise distances and gathered in one batched call. A caller that evaluates
+    the critic several times on the same states finds them once with
+    :meth:`find_neighbours` and passes them under ``neighbour_index_key``; without
+    that entry the critic searches on every call.
 
     Args:
         n_agent_inputs (int): observation size ``O`` of one agent.
@@ -304,6 +315,10 @@ class KNNCritic(_MultiAgentCritic):
             ``observation[..., start:stop]`` instead of ``position_key``, e.g.
             ``(2, 4)`` for the MPE observation (self velocity, then self position).
             Defaults to ``None``.
+        neighbour_index_key (str): leaf name of the optional input ``[*, N, k]``
+            (long) holding each agent's neighbours as :meth:`find_neighbours`
+            returns them, read instead of searching when present (not in
+            ``in_keys``). Defaults to ``"neighbour_index"``.
         observation_key, action_key, own_action_key, value_key, device: as in
             :class:`CentralizedCritic`.
 
@@ -326,6 +341,14 @@ class KNNCritic(_MultiAgentCritic):
         ... )
         >>> critic(td)["agents", "state_action_value"].shape
         torch.Size([4, 50, 1])
+
+        The neighbours found once and passed to the critic give the same values:
+
+        >>> index = critic.find_neighbours(td)  # [4, 50, 3]
+        >>> value = td["agents", "state_action_value"].clone()
+        >>> td[critic.neighbour_index_key] = index
+        >>> torch.equal(critic(td)["agents", "state_action_value"], value)
+        True
     """
 
     def __init__(
@@ -341,6 +364,7 @@ class KNNCritic(_MultiAgentCritic):
         activation_class: type[nn.Module] = nn.ReLU,
         position_key: str = "position",
         position_slice: tuple[int, int] | None = None,
+        neighbour_index_key: str = "neighbour_index",
         observation_key: str = "observation",
         action_key: str = "action",
         own_action_key: str = "own_action",
@@ -350,6 +374,7 @@ class KNNCritic(_MultiAgentCritic):
         self._check_k(k, n_agents)
         self.position_slice = position_slice
         self.position_key = None if position_slice is not None else (group, position_key)
+        self.neighbour_index_key = (group, neighbour_index_key)
         super().__init__(
             n_agents,
             group=group,
@@ -389,7 +414,7 @@ class KNNCritic(_MultiAgentCritic):
             )
 
     def neighbours(self, position: torch.Tensor) -> torch.Tensor:
-        """Indices of each agent's ``k`` nearest other agents, nearest first.
+        """Indices of each agent's ``k`` nearest other agents, nearest first: the search.
 
         Args:
             position (torch.Tensor): positions of shape ``[*, N, D]``.
@@ -405,12 +430,28 @@ class KNNCritic(_MultiAgentCritic):
         distance = distance.masked_fill(self_mask, float("inf"))
         return distance.topk(self.k, dim=-1, largest=False, sorted=True).indices
 
-    def _value(self, tensordict, observation, action, own_action):
+    def find_neighbours(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The neighbours of the positions of ``tensordict``, to pass under ``neighbour_index_key``.
+
+        Args:
+            tensordict (TensorDictBase): holds the positions at ``position_key``
+                (or the observation, with ``position_slice``), ``[*, N, D]``.
+
+        Returns:
+            a long tensor ``[*, N, k]``, as :meth:`neighbours`.
+        """
         if self.position_slice is not None:
-            position = observation[..., self.position_slice[0] : self.position_slice[1]]
+            start, stop = self.position_slice
+            position = tensordict.get(self.observation_key)[..., start:stop]
         else:
-            position = _align_leading(tensordict.get(self.position_key), action)
-        index = self.neighbours(position)  # [*, N, k]
+            position = tensordict.get(self.position_key)
+        return self.neighbours(position)
+
+    def _value(self, tensordict, observation, action, own_action):
+        index = tensordict.get(self.neighbour_index_key, None)
+        if index is None:
+            index = self.find_neighbours(tensordict)  # [*, N, k] on the positions' leading dims
+        index = _align_leading(index, action)  # [*, S, N, k]: shared like the observation
         features = torch.cat([observation, action], -1)  # [*, N, F]
         n_agents, n_features = features.shape[-2:]
         pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)

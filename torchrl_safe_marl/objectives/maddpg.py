@@ -56,6 +56,14 @@ class MADDPGLoss(LossModule):
     extra leading batch dims (``MultiAgentMLP`` critics do), and the diagonal
     :math:`Q_i` of its ``[*, N, N, 1]`` output is kept.
 
+    A critic that looks up each agent's nearest neighbours (one with a
+    ``find_neighbours`` method and a ``neighbour_index_key``, as
+    :class:`~torchrl_safe_marl.modules.KNNCritic`) has them found once per state of
+    the minibatch: the loss searches :math:`x` and :math:`x'` once each and writes
+    the indices at the critic's ``neighbour_index_key`` of every critic call on that
+    state (the online value and the actor loss on :math:`x`, the target on
+    :math:`x'`), in the loss's own copies of the batch.
+
     Args:
         actor_network (TensorDictModuleBase): the deterministic actors, reading the
             observations and writing ``(group, "action")`` of shape ``[*, N, A]``
@@ -348,8 +356,10 @@ class MADDPGLoss(LossModule):
             ``"pred_value_max"``, ``"target_value_max"`` and ``"td_error"`` (mean
             squared TD error).
         """
-        loss_value, metadata = self.loss_value(tensordict)
-        loss_actor, metadata_actor = self.loss_actor(tensordict)
+        index = self._find_neighbours(tensordict)  # [*, N, k] or None, once for x
+        next_index = self._find_neighbours(tensordict.get("next"))  # once for x'
+        loss_value, metadata = self._loss_value(tensordict, index, next_index)
+        loss_actor, metadata_actor = self._loss_actor(tensordict, index)
         metadata.update(metadata_actor)
         td_out = TensorDict(
             {"loss_actor": loss_actor, "loss_value": loss_value, **metadata}, batch_size=[]
@@ -363,6 +373,25 @@ class MADDPGLoss(LossModule):
             "actor_network_params",
         )
         return td_out
+
+    def _find_neighbours(self, state: TensorDictBase) -> torch.Tensor | None:
+        """The critic's neighbour index ``[*, N, k]`` of the positions in ``state``: one search.
+
+        ``None`` for a critic that has no ``find_neighbours`` (it then needs none).
+        """
+        find = getattr(self.value_network, "find_neighbours", None)
+        return None if find is None else find(state)
+
+    def _with_neighbours(self, state: TensorDictBase, index: torch.Tensor | None) -> TensorDictBase:
+        """``state`` (a copy owned by the loss) with the neighbour index the critic reads."""
+        if index is not None:
+            state.set(self.value_network.neighbour_index_key, index)
+        return state
+
+    def _critic_input_keys(self, critic: TensorDictModuleBase) -> list[NestedKey]:
+        """The critic's ``in_keys`` and its optional neighbour index."""
+        neighbour_index_key = getattr(critic, "neighbour_index_key", None)
+        return [*critic.in_keys, *([neighbour_index_key] if neighbour_index_key else [])]
 
     def _reduce(self, loss: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
         weights = self._maybe_get_priority_weight(tensordict)
@@ -379,11 +408,18 @@ class MADDPGLoss(LossModule):
         Returns:
             the reduced loss and an (empty) dict of diagnostics.
         """
+        return self._loss_actor(tensordict, self._find_neighbours(tensordict))
+
+    def _loss_actor(
+        self, tensordict: TensorDictBase, index: torch.Tensor | None
+    ) -> tuple[torch.Tensor, dict]:
+        """:meth:`loss_actor` with the critic's neighbour index of x (``None``: none needed)."""
         action_key = self.tensor_keys.action
         value_key = self.tensor_keys.state_action_value
         td_copy = tensordict.select(
             *self.actor_network.in_keys, *self.value_network.in_keys, action_key, strict=False
         ).detach()
+        td_copy = self._with_neighbours(td_copy, index)
         batch_action = td_copy.get(action_key)  # [*, N, A]
         td_copy = self.actor_network(td_copy)
         policy_action = td_copy.get(action_key)  # [*, N, A]
@@ -430,7 +466,7 @@ class MADDPGLoss(LossModule):
         value_key = self.tensor_keys.state_action_value
         critic = self._detached_value_network
         own_action_key = getattr(critic, "own_action_key", None)
-        td_critic = td_copy.select(*critic.in_keys, strict=False)
+        td_critic = td_copy.select(*self._critic_input_keys(critic), strict=False)
         if self.substitution == "auto" and own_action_key is not None:
             td_critic.set(action_key, batch_action)
             td_critic.set(own_action_key, policy_action)
@@ -479,9 +515,16 @@ class MADDPGLoss(LossModule):
         Args:
             tensordict (TensorDictBase): the replay batch.
         """
+        return self._value_target(tensordict, self._find_neighbours(tensordict.get("next")))
+
+    def _value_target(
+        self, tensordict: TensorDictBase, next_index: torch.Tensor | None
+    ) -> torch.Tensor:
+        """:meth:`value_target` with the critic's neighbour index of x' (``None``: none needed)."""
         td = self._estimator_input(tensordict)
         network_keys = {*self.actor_network.in_keys, *self.value_network.in_keys}
         next_td = tensordict.get("next").select(*network_keys, strict=False)
+        next_td = self._with_neighbours(next_td, next_index)
         with torch.no_grad():
             next_td = self._target_value_network(self._target_actor_network(next_td))
         next_value = next_td.get(self.tensor_keys.state_action_value)  # [*, N, 1]
@@ -496,10 +539,21 @@ class MADDPGLoss(LossModule):
         Returns:
             the reduced loss and a dict of scalar diagnostics.
         """
+        index = self._find_neighbours(tensordict)
+        next_index = self._find_neighbours(tensordict.get("next"))
+        return self._loss_value(tensordict, index, next_index)
+
+    def _loss_value(
+        self,
+        tensordict: TensorDictBase,
+        index: torch.Tensor | None,
+        next_index: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, dict]:
+        """:meth:`loss_value` with the critic's neighbour indices of x and x'."""
         td_copy = tensordict.select(*self.value_network.in_keys, strict=False).detach()
-        self.value_network(td_copy)
+        self.value_network(self._with_neighbours(td_copy, index))
         pred_value = td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)  # [*, N]
-        target_value = self.value_target(tensordict).squeeze(-1)  # [*, N]
+        target_value = self._value_target(tensordict, next_index).squeeze(-1)  # [*, N]
         loss_value = distance_loss(pred_value, target_value, loss_function=self.loss_function)
 
         td_error = (pred_value - target_value).pow(2).detach()  # [*, N]
