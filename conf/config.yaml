@@ -17,8 +17,11 @@ device: cpu                  # where the networks and the update run
 torch_threads: 2             # intra-op threads of the update; 1 per run when a sweep runs a run per core
 
 buffer:
-  size: 1_000_000            # replay capacity in frames (MADDPG: 1e6)
+  size: 1_000_000            # replay capacity in frames (MADDPG: 1e6); checked before the run
+                             # against the memory (or disk) its frames would take
   batch_size: 1024           # transitions per gradient step (MADDPG: 1024)
+  storage: memory            # memory: tensors on `device` | memmap: memory-mapped files in scratch_dir
+  scratch_dir: ${run_dir}/buffer  # memmap's files: a new or empty directory, removed after the run
 
 train:
   updates_per_batch: 20      # gradient steps per collected batch: the update-to-data ratio

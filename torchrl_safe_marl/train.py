@@ -43,6 +43,8 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     """MADDPG or independent DDPG: collection and replay rounds; the final eval metrics."""
     run_dir = Path(cfg.run_dir)
     env = builders.build_env(cfg, seed=cfg.seed)
+    # sized before anything runs: a buffer.size the machine cannot hold fails here
+    buffer = builders.build_replay_buffer(cfg, env)
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
     agents = builders.agents_of(env)
     group, teams = agents.group, agents.teams
@@ -74,7 +76,6 @@ def train_off_policy(cfg: DictConfig) -> dict[str, float]:
     if cfg.safety.enabled and fit is not None:
         for k, (mse, r2) in enumerate(zip(fit.heldout_mse, fit.heldout_r2)):
             log_scalars(logger, "safety_fit", {f"mse_{k}": mse, f"r2_{k}": r2}, 0)
-    buffer = builders.build_replay_buffer(cfg)
     collector = builders.build_collector(cfg, env, policy, counters["frames"])
     checkpoint_dir = run_dir / "checkpoints"
     stored_keys = builders.replay_keys(env)

@@ -25,7 +25,7 @@ from tensordict.nn import (
 )
 from torch import nn
 from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TruncatedNormal, ValueOperator
@@ -43,6 +43,7 @@ from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
 from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
 from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
 from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError, config_section
+from torchrl_safe_marl.training.replay import build_storage, frame_bytes
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
@@ -390,12 +391,37 @@ def replay_keys(env: EnvBase) -> list:
     return step + nxt
 
 
-def build_replay_buffer(cfg: DictConfig) -> TensorDictReplayBuffer:
-    """Uniform replay over the last ``cfg.buffer.size`` frames."""
+def build_replay_buffer(cfg: DictConfig, env: EnvBase | None = None) -> TensorDictReplayBuffer:
+    """Uniform replay over the last ``cfg.buffer.size`` frames, kept as ``cfg.buffer.storage`` says.
+
+    ``memory``: tensors on ``cfg.device``; ``memmap``: memory-mapped files in
+    ``cfg.buffer.scratch_dir``, sampled to ``cfg.device``. With ``env``, the frames
+    of :func:`replay_keys` are sized from its specs first and a ``buffer.size`` that
+    does not fit in the available memory (or the scratch dir's free disk) raises a
+    :class:`ConfigError` naming the largest one that does
+    (:func:`~torchrl_safe_marl.training.replay.check_storage_size`); the storage
+    itself is allocated at the first ``extend``, where a failed allocation raises
+    one too.
+    """
+    storage = cfg.buffer.get("storage", "memory")
+    bytes_per_frame = None if env is None else frame_bytes(env, replay_keys(env))
+    transform = None
+    if storage == "memmap" and torch.device(cfg.device).type != "cpu":
+
+        def transform(sample: TensorDictBase) -> TensorDictBase:
+            return sample.to(cfg.device)  # the files stay on the CPU
+
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.buffer.size, device=cfg.device),
+        storage=build_storage(
+            cfg.buffer.size,
+            storage,
+            device=cfg.device,
+            scratch_dir=cfg.buffer.get("scratch_dir") if storage == "memmap" else None,
+            bytes_per_frame=bytes_per_frame,
+        ),
         sampler=RandomSampler(),
         batch_size=cfg.buffer.batch_size,
+        transform=transform,
     )
 
 

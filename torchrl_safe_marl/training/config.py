@@ -17,6 +17,7 @@ ALGOS = OFF_POLICY_ALGOS + ON_POLICY_ALGOS
 OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
 COLLECTORS = ("sync", "multi_sync")
+STORAGES = ("memory", "memmap")
 CRITIC_ACTIONS = ("executed", "proposed")
 # critic constructor arguments that builders.build_critic passes from the env and the run
 CRITIC_PROVIDED = ("n_agent_inputs", "n_agent_actions", "n_agents", "group", "device")
@@ -89,6 +90,10 @@ def validate(cfg: DictConfig) -> None:
     if cfg.collector.kind not in COLLECTORS:
         raise ConfigError(
             f"collector.kind={cfg.collector.kind!r} is unknown; known: {list(COLLECTORS)}"
+        )
+    if cfg.buffer.get("storage", "memory") not in STORAGES:
+        raise ConfigError(
+            f"buffer.storage={cfg.buffer.storage!r} is unknown; known: {list(STORAGES)}"
         )
     if cfg.algo.name in ON_POLICY_ALGOS:
         _validate_on_policy(cfg)
