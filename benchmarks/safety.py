@@ -28,9 +28,13 @@ evaluation reward at most 10 % below MADDPG's (a higher reward passes too). A pl
 the cumulative collisions during training (mean with a ±1 std band over seeds) is
 saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
 
-    python benchmarks/safety.py [--frames 700000] [--seeds 0,1,2] [--jobs 1]
-        [--out benchmarks/results/safety] [--reuse DIR] [--envs navigation,obstacles]
-        [--extra "..."]
+    python benchmarks/safety.py [--part scripted|training|all] [--frames 700000]
+        [--seeds 0,1,2] [--jobs 1] [--out benchmarks/results/safety] [--reuse DIR]
+        [--envs navigation,obstacles,uav] [--extra "..."] [--scripted-worlds 64]
+
+``--part scripted`` (minutes) prints only the layer under scripted target-seeking UAV
+flights, beside the plain run (``benchmarks/scripted_layer.py``), with its PASS/MISS
+lines; ``--part training`` only the MADDPG against Safe-MADDPG study.
 
 ``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): only the seeds
 without a finished run there are trained (into their own ``seed_<seed>``
@@ -50,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+from scripted_layer import analytic_layer, scripted_table  # noqa: E402
 from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
@@ -250,9 +255,47 @@ def layer_at_evaluation(baseline: Result, safe: Result, episodes: int) -> str:
     )
 
 
+# The scripted target-seeking flights (benchmarks/scripted_layer.py): seed 000's task
+# at N = 5 and 10, with obstacles, and the swarm of 50.
+SCRIPTED_SETTINGS = {
+    "N=5": {"n_agents": 5},
+    "N=10": {"n_agents": 10},
+    "N=5, 3 obstacles": {"n_agents": 5, "n_obstacles": 3, "n_constraint_obstacles": 2},
+    "N=10, 3 obstacles": {"n_agents": 10, "n_obstacles": 3, "n_constraint_obstacles": 2},
+    "N=50": {"n_agents": 50},
+}
+SCRIPTED_LAYERS = {
+    "analytic, QP": analytic_layer("qp"),
+    "analytic, QP, 3 linearizations": analytic_layer("qp", iterations=3),
+    "analytic, joint QP": analytic_layer("joint"),
+}
+
+
+def scripted_part(worlds: int) -> None:
+    """The layer under target-seeking flights, beside the plain run, and its checks."""
+    print(
+        f"UAVs flown straight at their targets ({worlds} worlds, one 25-step episode each, "
+        "seed 1), plain and behind the layer (soft, ρ = 100, margin 0.05):\n"
+    )
+    text, checks = scripted_table(SCRIPTED_SETTINGS, SCRIPTED_LAYERS, worlds=worlds)
+    print(text)
+    print()
+    for met, line in checks:
+        print(f"{'PASS' if met else 'MISS'}  {line}")
+    print()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
+    parser.add_argument(
+        "--part",
+        choices=("scripted", "training", "all"),
+        default="all",
+        help="scripted: the layer under target-seeking UAV flights (minutes); "
+        "training: MADDPG against Safe-MADDPG (hours)",
+    )
+    parser.add_argument("--scripted-worlds", type=int, default=64)
     parser.add_argument(
         "--frames", type=int, default=700_000, help="env frames per run (700k: the README's runs)"
     )
@@ -273,6 +316,10 @@ def main() -> None:
         help=f"comma-separated envs to run, of {', '.join(ENVS)} (e.g. one per process)",
     )
     args = parser.parse_args()
+    if args.part in ("scripted", "all"):
+        scripted_part(args.scripted_worlds)
+    if args.part == "scripted":
+        return
     envs = args.envs.split(",")
     unknown = [env for env in envs if env not in ENVS]
     if unknown:

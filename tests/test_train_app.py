@@ -335,5 +335,5 @@ def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path:
 
 
 def test_analytic_safety_on_a_scenario_without_jacobian_names_the_scenario(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="'uav'"):
-        train(compose_config([*TINY, "safety=layer", "env=uav"], tmp_path))
+    with pytest.raises(ValueError, match="'unicycle'"):
+        train(compose_config([*TINY, "safety=layer", "env=unicycle"], tmp_path))
