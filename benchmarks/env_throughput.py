@@ -15,15 +15,18 @@ a fresh process). Targets: ``B=256, N=3`` at least 100× mpe2's parallel API; ou
 PettingZoo adapter at ``B=1`` no slower than mpe2; peak memory under 1 GiB.
 
 With ``--overhead``, prints instead what the TorchRL interface costs on top of the
-physics at ``B=256`` worlds, per step in ms (medians of interleaved repeats): the
-physics alone (``ParticleSimulator.step``), the full env through
-``step_and_maybe_reset`` (what TorchRL's collectors call), with the constraints
-computed and without (``ParticleEnv(..., constraints=False)``), and a do-nothing
-``EnvBase`` with the same specs (TorchRL's own cost per step). Targets, on the env
-without constraints: env/physics at most 2.5× at ``N=3`` and 1.5× at ``N=50``.
+physics at ``B=256`` worlds, per step in ms: the physics alone
+(``ParticleSimulator.step``, its worlds reset every ``max_steps`` steps as the env's
+are), the full env through ``step_and_maybe_reset`` (what TorchRL's collectors call)
+with the constraints computed and without (``ParticleEnv(..., constraints=False)``),
+and a do-nothing ``EnvBase`` with the same specs (TorchRL's own cost per step).
+Medians of interleaved repeats, in the process's CPU time by default (what other
+processes on a shared machine take does not count; ``--clock wall`` for wall-clock
+time). Targets, on the env without constraints: env/physics at most 2.5× at ``N=3``
+and 1.5× at ``N=50``.
 
     python benchmarks/env_throughput.py [--seconds 1.0] [--repeats 3]
-    python benchmarks/env_throughput.py --overhead [--seconds 0.3] [--repeats 7]
+    python benchmarks/env_throughput.py --overhead [--seconds 0.3] [--repeats 7] [--clock cpu]
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -142,6 +146,7 @@ def peak_memory(num_envs: int, n_agents: int) -> dict[str, float]:
 
 OVERHEAD_CASES = (("navigation", 3), ("navigation", 10), ("navigation", 50), ("uav", 50))
 OVERHEAD_TARGETS = {3: 2.5, 50: 1.5}  # N → the most env/physics may be, without constraints
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
 
 
 class DoNothingEnv(EnvBase):
@@ -206,11 +211,22 @@ def env_stepper(env: EnvBase, action: torch.Tensor) -> Callable[[], None]:
 
 
 def overhead_row(
-    scenario: str, n_agents: int, num_envs: int, seconds: float, repeats: int
+    scenario: str,
+    n_agents: int,
+    num_envs: int,
+    seconds: float,
+    repeats: int,
+    clock: Callable[[], float],
 ) -> list[tuple]:
     """Physics, env (constraints on and off) and do-nothing env ms per step, interleaved."""
     simulator = ParticleSimulator(scenario, num_envs, seed=0, n_agents=n_agents)
     simulator.reset()
+
+    def physics() -> None:
+        _, terminated, truncated = simulator.step(numpy_action)
+        if (terminated | truncated).all():  # new episodes, as the env's: states alike
+            simulator.reset()
+
     envs = {
         flag: ParticleEnv(scenario, num_envs=num_envs, n_agents=n_agents, seed=0, constraints=flag)
         for flag in (True, False)
@@ -218,13 +234,14 @@ def overhead_row(
     action = envs[True].full_action_spec["agents", "action"].rand()  # [B, N, A]
     numpy_action = action.numpy().astype(np.float64)
     steps = {
-        "physics": lambda: simulator.step(numpy_action),
+        "physics": physics,
         "env": env_stepper(envs[True], action),
         "env, no constraints": env_stepper(envs[False], action),
         "do-nothing": env_stepper(DoNothingEnv(envs[True]), action),
         "do-nothing, no constraints": env_stepper(DoNothingEnv(envs[False]), action),
     }
-    ms = {name: 1e3 / r for name, r in interleaved_rates(steps, seconds, repeats).items()}
+    rates = interleaved_rates(steps, seconds, repeats, clock)
+    ms = {name: 1e3 / rate for name, rate in rates.items()}
     rows = []
     for constraints, suffix in ((False, ", no constraints"), (True, "")):
         ratio = ms["env" + suffix] / ms["physics"]
@@ -247,10 +264,11 @@ def overhead_row(
     return rows
 
 
-def overhead(seconds: float, repeats: int) -> None:
+def overhead(seconds: float, repeats: int, clock_name: str) -> None:
+    clock = CLOCKS[clock_name]
     rows = []
     for scenario, n_agents in OVERHEAD_CASES:
-        rows += overhead_row(scenario, n_agents, 256, seconds, repeats)
+        rows += overhead_row(scenario, n_agents, 256, seconds, repeats, clock)
     header = (
         "scenario",
         "N",
@@ -264,6 +282,7 @@ def overhead(seconds: float, repeats: int) -> None:
         "",
     )
     print(markdown_table(header, rows))
+    print(f"\n{clock_name} time per step, medians of {repeats} interleaved repeats of {seconds} s")
 
 
 def main() -> None:
@@ -276,11 +295,17 @@ def main() -> None:
         action="store_true",
         help="print the TorchRL interface's cost against the physics instead",
     )
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="cpu",
+        help="--overhead's clock: this process's CPU time (robust to other load) or wall time",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     np.random.seed(0)
     if args.overhead:
-        overhead(args.seconds, args.repeats)
+        overhead(args.seconds, args.repeats, args.clock)
         return
 
     rows, reference = [], {}

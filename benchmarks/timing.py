@@ -49,21 +49,26 @@ class Stopwatch:
 
 
 def interleaved_rates(
-    steps: Mapping[str, Callable[[], object]], seconds: float, repeats: int
+    steps: Mapping[str, Callable[[], object]],
+    seconds: float,
+    repeats: int,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> dict[str, float]:
     """Median calls per second of each step, the steps timed in turn within every repeat.
 
     Like :func:`rate`, but a repeat times every step once before the next repeat
     starts, so that a burst of outside load on a shared machine falls on all steps
-    alike rather than on the one being timed.
+    alike rather than on the one being timed. ``clock`` measures the time: wall-clock
+    by default, ``time.process_time`` for the CPU time of this process alone (the
+    time other processes hold the cores does not count).
     """
     for step in steps.values():
         step()  # warm-up
     rates: dict[str, list[float]] = {name: [] for name in steps}
     for _ in range(repeats):
         for name, step in steps.items():
-            calls, start = 0, time.perf_counter()
-            while (elapsed := time.perf_counter() - start) < seconds:
+            calls, start = 0, clock()
+            while (elapsed := clock() - start) < seconds:
                 step()
                 calls += 1
             rates[name].append(calls / elapsed)

@@ -133,19 +133,22 @@ class ParticleSimulator:
         truncated = (self.steps >= self.max_steps) & ~terminated
         return reward, terminated, truncated
 
-    def observe(self, constraints: bool = True) -> Observation:
+    def observe(self, constraints: bool = True, copy: bool = True) -> Observation:
         """Observations, positions, constraints and metrics of the current state.
 
         Args:
             constraints: compute the scenario's constraints (with their jacobians);
                 ``False`` skips them, and :attr:`Observation.constraints` is ``None``.
+            copy: positions and velocities as copies; ``False`` gives views of the
+                world's state, valid until the next step or reset.
         """
         world, scenario = self.world, self.scenario
         computed = self.constraints() if constraints else None
+        position, velocity = world.agent_pos, world.agent_vel
         return Observation(
             observation=scenario.observation(world),
-            position=world.agent_pos.copy(),
-            velocity=world.agent_vel.copy(),
+            position=position.copy() if copy else position,
+            velocity=velocity.copy() if copy else velocity,
             constraints=computed,
             info=scenario.info(world),
         )

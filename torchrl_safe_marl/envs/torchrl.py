@@ -98,9 +98,9 @@ class ParticleEnv(EnvBase):
             self.scenario.groups() if group_map == "teams" else {"agents": slice(0, n_agents)}
         )
         self.with_constraints = bool(constraints)
-        # each group's agent slice and tensordict batch size [B, n_group]
+        # each group's tensordict batch size [B, n_group]
         self._group_shapes = {
-            group: torch.Size([num_envs, len(range(n_agents)[agents])])
+            group: torch.Size([self.num_envs, len(range(n_agents)[agents])])
             for group, agents in self.group_map.items()
         }
         self._make_specs()
@@ -195,15 +195,13 @@ class ParticleEnv(EnvBase):
                 env_ids = np.flatnonzero(mask)
         self.simulator.reset(env_ids)
         not_done = np.zeros(self.num_envs, dtype=bool)
-        observation = self.simulator.observe(constraints=self.with_constraints)
-        return self._build(observation, None, not_done, not_done)
+        return self._build(self._observe(), None, not_done, not_done)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         parts = [tensordict.get((group, "action")) for group in self.group_map]
         action = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         reward, terminated, truncated = self.simulator.step(action.numpy(force=True))
-        observation = self.simulator.observe(constraints=self.with_constraints)
-        return self._build(observation, reward, terminated, truncated)
+        return self._build(self._observe(), reward, terminated, truncated)
 
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # EnvBase reshapes each reward to its spec and fills in missing done keys here;
@@ -214,6 +212,10 @@ class ParticleEnv(EnvBase):
         return next_tensordict
 
     # ---- helpers -------------------------------------------------------------------------
+    def _observe(self) -> Observation:
+        # positions and velocities as views: _build converts them straight away
+        return self.simulator.observe(constraints=self.with_constraints, copy=False)
+
     def _reset_mask(self, tensordict: TensorDictBase) -> np.ndarray | None:
         """Which worlds to reset: root ``_reset`` or any agent's group ``_reset``, ``[B]``."""
         masks = []
@@ -235,17 +237,16 @@ class ParticleEnv(EnvBase):
         truncated: np.ndarray,
     ) -> TensorDict:
         # Every value is built with its spec's shape, dtype and device, so that the
-        # tensordicts skip their per-value checks (as TorchRL's GymLikeEnv). Every step
-        # gets new arrays: collectors keep the tensordicts of earlier steps.
+        # tensordicts skip their per-value checks (as TorchRL's GymLikeEnv). Each is a
+        # new tensor (collectors keep the tensordicts of earlier steps), made by one
+        # numpy conversion.
         device = self.device
         convert = _to_cpu_tensor if device.type == "cpu" else functools.partial(_to_tensor, device)
-        flags = np.empty((len(DONE_KEYS), self.num_envs, 1), dtype=bool)  # [3, B, 1]
-        np.logical_or(terminated, truncated, out=flags[0, :, 0])
-        flags[1, :, 0] = terminated
-        flags[2, :, 0] = truncated
-        source: dict[str, torch.Tensor | TensorDict] = {
-            key: convert(flag, np.bool_) for key, flag in zip(DONE_KEYS, flags)
+        root_flags = {
+            key: convert(flag[:, None], np.bool_)  # [B, 1]
+            for key, flag in zip(DONE_KEYS, (terminated | truncated, terminated, truncated))
         }
+        source: dict[str, torch.Tensor | TensorDict] = dict(root_flags)
         source["entity_position"] = convert(self.simulator.world.pos[:, self.n_agents :])
         arrays = {
             "observation": (obs.observation, np.float32),
@@ -263,20 +264,17 @@ class ParticleEnv(EnvBase):
             group_td["info"] = TensorDict._new_unsafe(info, batch_size=shape, device=device)
             if reward is not None:
                 group_td["reward"] = convert(reward[:, agents, None])
-            # the episode flags of every agent, [3, B, n, 1]
-            group_flags = np.empty((len(DONE_KEYS), *shape, 1), dtype=bool)
-            group_flags[...] = flags[:, :, None]
-            group_td.update(
-                (key, convert(flag, np.bool_)) for key, flag in zip(DONE_KEYS, group_flags)
-            )
+            # every agent's flag is its world's: [B, 1] read as [B, n, 1], stride 0 along n
+            for key, flag in root_flags.items():
+                group_td[key] = flag.as_strided((*shape, 1), (1, 0, 1))
             source[group] = TensorDict._new_unsafe(group_td, batch_size=shape, device=device)
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=device)
 
 
 def _to_cpu_tensor(array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
-    """A new tensor of ``array``'s values: one numpy pass converts and lays out, and
-    ``from_numpy`` shares the result (a copy is made unless ``array`` already has
-    ``dtype`` and a C layout, as the arrays of one step do that are made for it)."""
+    """``array``'s values as a C-contiguous ``dtype`` tensor: one numpy pass converts
+    and lays out, ``from_numpy`` shares the result (``array`` itself where it already
+    is so: the step's own new arrays, such as its done flags)."""
     return torch.from_numpy(np.asarray(array, dtype=dtype, order="C"))
 
 
