@@ -218,16 +218,13 @@ class ParticleEnv(EnvBase):
 
     def _reset_mask(self, tensordict: TensorDictBase) -> np.ndarray | None:
         """Which worlds to reset: root ``_reset`` or any agent's group ``_reset``, ``[B]``."""
-        masks = []
-        if "_reset" in tensordict:
-            masks.append(tensordict.get("_reset").reshape(self.num_envs, -1).any(-1))
-        for group in self.group_map:
-            key = (group, "_reset")
-            if key in tensordict:
-                masks.append(tensordict.get(key).reshape(self.num_envs, -1).any(-1))
-        if not masks:
-            return None
-        return torch.stack(masks).any(0).cpu().numpy()
+        mask = None
+        for key in ("_reset", *((group, "_reset") for group in self.group_map)):
+            flags = tensordict.get(key, None)
+            if flags is not None:
+                flags = flags.reshape(self.num_envs, -1).any(-1)
+                mask = flags if mask is None else mask | flags
+        return None if mask is None else mask.numpy(force=True)
 
     def _build(
         self,
