@@ -19,7 +19,8 @@ physics at ``B=256`` worlds, per step in ms: the physics alone
 (``ParticleSimulator.step``, its worlds reset every ``max_steps`` steps as the env's
 are), the full env through ``step_and_maybe_reset`` (what TorchRL's collectors call)
 with the constraints computed and without (``ParticleEnv(..., constraints=False)``),
-and a do-nothing ``EnvBase`` with the same specs (TorchRL's own cost per step).
+and a do-nothing ``EnvBase`` with the same specs (TorchRL's own cost per step), and
+what the env adds to those two, ``(env − physics − do-nothing) / physics``.
 Medians of interleaved repeats, in the process's CPU time by default (what other
 processes on a shared machine take does not count; ``--clock wall`` for wall-clock
 time). Targets, on the env without constraints: env/physics at most 2.5× at ``N=3``
@@ -240,11 +241,22 @@ def overhead_row(
         "do-nothing": env_stepper(DoNothingEnv(envs[True]), action),
         "do-nothing, no constraints": env_stepper(DoNothingEnv(envs[False]), action),
     }
-    rates = interleaved_rates(steps, seconds, repeats, clock)
-    ms = {name: 1e3 / rate for name, rate in rates.items()}
+    # each repeat times every step once, in turn; the ratios are taken within a repeat
+    repeat_ms = []
+    for _ in range(repeats):
+        rates = interleaved_rates(steps, seconds, 1, clock)
+        repeat_ms.append({name: 1e3 / rate for name, rate in rates.items()})
+    ms = {name: statistics.median(run[name] for run in repeat_ms) for name in steps}
+
+    def median_ratio(name: str, minus: str | None = None) -> float:
+        return statistics.median(
+            (run[name] - (run[minus] + run["physics"] if minus else 0.0)) / run["physics"]
+            for run in repeat_ms
+        )
+
     rows = []
     for constraints, suffix in ((False, ", no constraints"), (True, "")):
-        ratio = ms["env" + suffix] / ms["physics"]
+        ratio = median_ratio("env" + suffix)
         target = OVERHEAD_TARGETS.get(n_agents) if not constraints else None
         verdict = "" if target is None else ("PASS" if ratio <= target else "MISS")
         rows.append(
@@ -256,6 +268,7 @@ def overhead_row(
                 ms["physics"],
                 ms["env" + suffix],
                 ms["do-nothing" + suffix],
+                f"{median_ratio('env' + suffix, minus='do-nothing' + suffix):.2f}×",
                 f"{ratio:.2f}×",
                 "" if target is None else f"≤ {target}×",
                 verdict,
@@ -277,12 +290,16 @@ def overhead(seconds: float, repeats: int, clock_name: str) -> None:
         "physics ms",
         "env ms",
         "do-nothing EnvBase ms",
+        "(env − physics − do-nothing) / physics",
         "env / physics",
         "target",
         "",
     )
     print(markdown_table(header, rows))
-    print(f"\n{clock_name} time per step, medians of {repeats} interleaved repeats of {seconds} s")
+    print(
+        f"\n{clock_name} time per step, medians of {repeats} interleaved repeats of {seconds} s "
+        "(ratios: medians of the ratios within a repeat)"
+    )
 
 
 def main() -> None:
