@@ -162,7 +162,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     out = Path(options.out or Path(cfg.run_dir) / "evaluation")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(options.seed)
-    env = builders.build_env(cfg, seed=options.seed, num_envs=options.episodes)
+    adds_layer = options.layer not in (None, "off")
+    env = builders.build_env(
+        cfg,
+        seed=options.seed,
+        num_envs=options.episodes,
+        constraints=bool(cfg.safety.enabled) or adds_layer,
+    )
     agents = builders.agents_of(env)
     group, teams = agents.group, agents.teams
     safety = builders.build_safety(cfg, env)

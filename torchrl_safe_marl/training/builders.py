@@ -70,16 +70,23 @@ def base_env(env: EnvBase) -> ParticleEnv:
     return env.base_env if isinstance(env, TransformedEnv) else env
 
 
-def build_env(cfg: DictConfig, seed: int, num_envs: int | None = None) -> TransformedEnv:
+def build_env(
+    cfg: DictConfig, seed: int, num_envs: int | None = None, constraints: bool | None = None
+) -> TransformedEnv:
     """The env of ``cfg.env`` with the transforms the run needs.
 
     ``InitTracker`` marks episode starts (OU noise and parameter noise reset on it);
     ``EpisodeSum`` accumulates each agent's reward, collisions and distance over the
-    episode, and ``StepCounter`` its length, for logging.
+    episode, and ``StepCounter`` its length, for logging. The constraints are computed
+    only for a run with a safety layer (or where ``constraints`` asks for them): nothing
+    else reads them.
     """
     overrides = {"seed": seed, "device": cfg.device}
     if num_envs is not None:
         overrides["num_envs"] = num_envs
+    if constraints is None:
+        constraints = cfg.env.get("constraints", bool(cfg.safety.enabled))
+    overrides["constraints"] = bool(constraints)
     with config_section("env"):
         env = make_env(OmegaConf.to_container(cfg.env, resolve=True), **overrides)
     group = agents_of(env).group
