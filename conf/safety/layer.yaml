@@ -14,13 +14,24 @@ critic_action: proposed  # the action stored and learned by the critic: proposed
                          # seeds; the policy then leans on the layer, see README "Does it make MADDPG safe?")
 correction_penalty: 0.3  # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)
                          # (benchmarks/safety.py: 1.0 on navigation, where only agents constrain each other)
-pretrain:                # safety.model=learned only: Dalal step 1, random actions then a fit
-                         # of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
-  episodes: 8000         # random-action episodes (Dalal et al.: 1000; the transitions near a
+pretrain:                # safety.model=learned only: Dalal step 1, episodes of the behaviour below, then
+                         # a fit of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
+  episodes: 8000         # episodes collected (Dalal et al.: 1000; the transitions near a
                          # collision, those the layer acts on, are few and noisy)
   hidden: 64             # hidden units of each constraint's network (Dalal et al.: 10, too few
                          # to read the k-th nearest partner's direction off the observation)
   epochs: 10
   batch_size: 1024       # (Dalal et al.: 256)
   lr: 0.003
+  action_input: false    # g(o, a): the networks read the action too, and the layer linearizes them at
+                         # the proposal (and at its iterates, safety.iterations): for actions that act
+                         # nonlinearly, such as the UAV's pitch and yaw
+  partner_observation: false  # each constraint's network also reads the observation of the agent the
+                         # constraint couples to, so the pair's relative state is a linear function of
+                         # its input (otherwise the network must pick the partner out of the observation)
+  behaviour: random      # random: uniform actions (Dalal et al.) | scripted: the scenario's scripted
+                         # controller (uav: every UAV flies at its target, so UAVs meet), mixed as below
+  random_fraction: 0.3   # behaviour=scripted: share of agent-steps that take a uniform random action
+  action_noise: 0.3      # behaviour=scripted: std of a Gaussian noise on the controller's actions
+  near_weight: 1.0       # loss weight of the transitions the step can make unsafe (the others: 1)
   load: null             # path of a saved model (constraint_model.pt of an earlier run) to skip the fit
