@@ -328,7 +328,10 @@ def build_collector(
         {"env": OmegaConf.to_container(cfg.env, resolve=True), "device": cfg.device}
     )
     return MultiSyncCollector(
-        [partial(build_env, env_cfg, seed=seed) for seed in worker_seeds(cfg.seed, workers)],
+        [
+            partial(build_env, env_cfg, seed=seed, constraints=bool(cfg.safety.enabled))
+            for seed in worker_seeds(cfg.seed, workers)
+        ],
         policy,
         init_random_frames=-(-init_random // workers) or None,
         cat_results=0,
