@@ -230,3 +230,33 @@ def test_app_builds_the_analytic_layer_on_the_uav() -> None:
     td = layer(TargetSeekingUAVController()(env.reset()))
     assert td["agents", "action"].shape == (2, 3, 2)
     assert math.isfinite(td["agents", "safety", "correction"].sum().item())
+
+
+def test_app_fits_the_action_reading_learned_model_on_target_seeking_flights() -> None:
+    recipe = [
+        "safety=learned",
+        "safety.pretrain.action_input=true",
+        "safety.pretrain.partner_observation=true",
+        "safety.pretrain.behaviour=scripted",
+        "safety.pretrain.episodes=8",
+        "safety.pretrain.epochs=1",
+        "safety.pretrain.batch_size=64",
+    ]
+    cfg = compose_config(["env=uav", "env.num_envs=4", *recipe])
+    env = builders.build_env(cfg, seed=0)
+    model, report = builders.build_constraint_model(cfg, env, fit=True)
+    assert report is not None and report.num_train > 0
+    layer = builders.build_safety(cfg, env, model)
+    assert layer.linearizes_at_action
+    # an untrained model of the same config takes the fitted one's weights (checkpoints)
+    untrained, _ = builders.build_constraint_model(cfg, env, fit=False)
+    untrained.load_state_dict(model.state_dict())
+    td = layer(TargetSeekingUAVController()(env.reset()))
+    assert torch.isfinite(td["agents", "action"]).all()
+
+
+def test_scripted_pretraining_behaviour_outside_the_uav_names_the_scenario() -> None:
+    cfg = compose_config(["env=navigation", "safety=learned", "safety.pretrain.behaviour=scripted"])
+    env = builders.build_env(cfg, seed=0, num_envs=2)
+    with pytest.raises(builders.ConfigError, match="'navigation'"):
+        builders.build_constraint_model(cfg, env, fit=True)

@@ -33,6 +33,7 @@ from torchrl.objectives import ReinforceLoss, SoftUpdate, ValueEstimators
 
 from torchrl_safe_marl.envs import ParticleEnv, make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
+from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController
 from torchrl_safe_marl.modules import (
     action_bounds_from_spec,
     make_actor,
@@ -156,6 +157,7 @@ def build_exploration(cfg: DictConfig, env: EnvBase, actor: TensorDictModuleBase
 
 
 SAFETY_MODELS = ("analytic", "learned")
+PRETRAIN_BEHAVIOURS = ("random", "scripted")  # the actions of Dalal's step 1
 
 
 def build_constraint_model(
@@ -187,26 +189,54 @@ def build_constraint_model(
     pretrain = cfg.safety.pretrain
     if pretrain.load:
         return LearnedConstraintModel.load(pretrain.load), None
+    options = {  # runs configured before these options keep Dalal's g(o)
+        "action_input": pretrain.get("action_input", False),
+        "partner_observation": pretrain.get("partner_observation", False),
+    }
     if not fit:
         n_constraints = env.observation_spec[agents.group, "constraint"].shape[-1]
+        coupled = (agents.group, "constraint_partner") in env.observation_spec.keys(True)
         model = LearnedConstraintModel(
             agents.observation_dim,
             agents.action_dim,
             n_constraints,
             hidden=pretrain.hidden,
+            coupled=coupled,
             group=agents.group,
+            **options,
         )
         return model, None
-    return fit_constraint_model(
-        base_env(env),
-        num_episodes=pretrain.episodes,
-        hidden=pretrain.hidden,
-        epochs=pretrain.epochs,
-        batch_size=pretrain.batch_size,
-        lr=pretrain.lr,
-        seed=cfg.seed,
-        group=agents.group,
-    )
+    behaviour = pretrain.get("behaviour", "random")
+    if behaviour not in PRETRAIN_BEHAVIOURS:
+        raise ConfigError(
+            f"safety.pretrain.behaviour={behaviour!r} is unknown; "
+            f"known: {list(PRETRAIN_BEHAVIOURS)}"
+        )
+    if behaviour == "scripted":
+        if cfg.env.scenario != "uav":
+            raise ConfigError(
+                "safety.pretrain.behaviour=scripted has a scripted controller for env=uav only, "
+                f"not {cfg.env.scenario!r}"
+            )
+        options |= {
+            "policy": TargetSeekingUAVController(group=agents.group),
+            "random_fraction": pretrain.random_fraction,
+            "action_noise": pretrain.action_noise,
+        }
+    with config_section("safety"):
+        return fit_constraint_model(
+            base_env(env),
+            num_episodes=pretrain.episodes,
+            hidden=pretrain.hidden,
+            epochs=pretrain.epochs,
+            batch_size=pretrain.batch_size,
+            lr=pretrain.lr,
+            seed=cfg.seed,
+            group=agents.group,
+            near_weight=pretrain.get("near_weight", 1.0),
+            actuator=base_env(env).scenario.actuator(),
+            **options,
+        )
 
 
 def build_safety(
