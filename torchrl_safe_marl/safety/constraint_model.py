@@ -436,7 +436,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
             has_partner = (partner >= 0).unsqueeze(-1)  # [*, N, K, 1]
             index = partner.clamp_min(0)
         if cfg.partner_observation:
-            partner_observation = _gather_agents(observation, index) * has_partner  # [*, N, K, O]
+            partner_observation = gather_agents(observation, index) * has_partner  # [*, N, K, O]
         if not cfg.action_input:
             grad = self.jacobian(observation, partner_observation=partner_observation)
             tensordict.set(self.out_key, grad)
@@ -446,7 +446,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         prediction = tensordict.get(self.constraint_key) + change  # [*, N, K]
         tensordict.set(self.out_key, grad)  # [*, N, K, A]
         if cfg.coupled:
-            partner_action = _gather_agents(action, index) * has_partner  # [*, N, K, A]
+            partner_action = gather_agents(action, index) * has_partner  # [*, N, K, A]
             partner_change, partner_grad = self.linearize(
                 observation, partner_action, partner_observation
             )
@@ -590,8 +590,8 @@ class AnalyticConstraintModel(TensorDictModuleBase):
         force_grad = self.actuator.jacobian(action)  # [*, N, D, A]
         has_partner = (partner >= 0).unsqueeze(-1)  # [*, N, K, 1]
         index = partner.clamp_min(0)
-        partner_force = _gather_agents(force, index) * has_partner  # [*, N, K, D]
-        partner_force_grad = _gather_agents(force_grad, index)  # [*, N, K, D, A]
+        partner_force = gather_agents(force, index) * has_partner  # [*, N, K, D]
+        partner_force_grad = gather_agents(force_grad, index)  # [*, N, K, D, A]
         relative_force = force.unsqueeze(-2) - partner_force
         prediction = tensordict.get(self.constraint_key) + (jacobian * relative_force).sum(-1)
         grad = (jacobian.unsqueeze(-1) * force_grad.unsqueeze(-3)).sum(-2)  # [*, N, K, A]
@@ -602,7 +602,7 @@ class AnalyticConstraintModel(TensorDictModuleBase):
         return tensordict
 
 
-def _gather_agents(values: Tensor, index: Tensor) -> Tensor:
+def gather_agents(values: Tensor, index: Tensor) -> Tensor:
     """``values[..., index[..., i, k], :]`` for per-agent values ``[*, N, *F]``.
 
     Args:

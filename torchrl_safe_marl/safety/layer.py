@@ -34,6 +34,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_safe_marl.safety.constraint_model import gather_agents
 from torchrl_safe_marl.safety.projection import (
     DEFAULT_MAX_ITER,
     DEFAULT_TOL,
@@ -340,12 +341,7 @@ class SafetyLayer(TensorDictModuleBase):
         if prediction is not None:
             constraint = prediction - (grad * point.unsqueeze(-2)).sum(-1)
             if joint and partner_grad is not None:
-                index = partner.clamp_min(0)
-                partner_point = torch.gather(
-                    point.unsqueeze(-3).expand(*partner.shape[:-1], *point.shape[-2:]),
-                    -2,
-                    index.unsqueeze(-1).expand(*index.shape, point.shape[-1]),
-                )  # ā of each constraint's partner, [*, N, K, A]
+                partner_point = gather_agents(point, partner.clamp_min(0))  # [*, N, K, A]
                 constraint = constraint - (partner_grad * partner_point).sum(-1)
         return self.project(action, constraint, grad, partner, partner_grad)
 
