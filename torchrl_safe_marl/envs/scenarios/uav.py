@@ -49,10 +49,11 @@ far end, the stopping point, moves by ``F·dt²/(m·d)`` each step, exactly line
 thrust, so a turn changes the path by as much as a force of the thrust's size would.
 A UAV cannot take the zero force that keeps the 2-D constraints satisfiable, but it
 can point its thrust away from a constraint (or brake by pointing it backwards); the
-linearization at the proposed action finds that turn when the thrust's sensitivity to
-pitch and yaw is not orthogonal to the constraint (it is exactly head-on). Info: ``collisions`` (UAVs and
-obstacles overlapped), ``distance`` (to the UAV's own target), ``success``
-(within ``capture_radius`` of it), ``angle`` (``α``).
+linearization at the proposed action finds that turn unless the thrust's sensitivity to
+pitch and yaw is orthogonal to the constraint, as for two UAVs flying exactly head-on.
+
+Info: ``collisions`` (UAVs and obstacles overlapped), ``distance`` (to the UAV's own
+target), ``success`` (within ``capture_radius`` of it), ``angle`` (``α``).
 """
 
 from __future__ import annotations
