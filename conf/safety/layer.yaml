@@ -2,7 +2,8 @@
 #   a* = argmin ½‖a − ã‖²  s.t.  c_k(s) + g_k(o)ᵀa ≤ C_k − margin  (and the action box).
 # The executed action is a*; safety.critic_action says which one the critic learns Q of.
 enabled: true
-model: analytic          # analytic: the env's own sensitivity (constraint_jacobian) | learned: g(o; w) fitted first
+model: analytic          # analytic: the env's own sensitivity (constraint_jacobian, or on the UAV the
+                         # thrust linearized at the proposal) | learned: g(o; w) fitted first
 solver: qp               # closed_form (Dalal prop. 1) | qp (all K constraints + box) | joint (pairs coupled)
 soft: true               # slack ε ≥ 0 with penalty rho·‖ε‖₁: always feasible (Sheebaelhamd et al. 2021)
 rho: 100.0               # slack penalty

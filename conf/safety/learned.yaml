@@ -1,5 +1,6 @@
-# The safety layer with Dalal et al.'s learned constraint model (for scenarios whose
-# action acts nonlinearly, such as the UAV's pitch and yaw).
+# The safety layer with Dalal et al.'s learned constraint model g(o; w), fitted first
+# (for scenarios without an analytic model, such as the unicycle; on the UAV see
+# safety.pretrain.action_input and partner_observation).
 defaults:
   - layer
   - _self_
