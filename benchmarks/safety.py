@@ -30,7 +30,8 @@ saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
 
     python benchmarks/safety.py [--part scripted|training|all] [--frames 700000]
         [--seeds 0,1,2] [--jobs 1] [--out benchmarks/results/safety] [--reuse DIR]
-        [--envs navigation,obstacles,uav] [--extra "..."] [--scripted-worlds 64]
+        [--envs navigation,obstacles,uav] [--settings MADDPG,Safe-MADDPG] [--extra "..."]
+        [--scripted-worlds 64]
 
 ``--part scripted`` (minutes) prints only the layer under scripted target-seeking UAV
 flights, beside the plain run (``benchmarks/scripted_layer.py``), with its PASS/MISS
@@ -315,6 +316,12 @@ def main() -> None:
         default=",".join(ENVS),
         help=f"comma-separated envs to run, of {', '.join(ENVS)} (e.g. one per process)",
     )
+    parser.add_argument(
+        "--settings",
+        default=",".join(SETTINGS),
+        help=f"comma-separated settings to train, of {', '.join(SETTINGS)} (e.g. one per "
+        "process into the same --out; the tables need both, read back with --reuse)",
+    )
     args = parser.parse_args()
     if args.part in ("scripted", "all"):
         scripted_part(args.scripted_worlds)
@@ -324,10 +331,14 @@ def main() -> None:
     unknown = [env for env in envs if env not in ENVS]
     if unknown:
         parser.error(f"--envs: unknown env(s) {unknown}; choose from {list(ENVS)}")
+    settings = args.settings.split(",")
+    unknown = [setting for setting in settings if setting not in SETTINGS]
+    if unknown:
+        parser.error(f"--settings: unknown setting(s) {unknown}; choose from {list(SETTINGS)}")
     runs_dir = args.reuse or args.out
     budget = [f"collector.total_frames={args.frames}"]
     for env in envs:
-        for setting in SETTINGS:
+        for setting in settings:
             label = f"{env}, {setting}"
             sweep_dir = runs_dir / sweep_name(env, setting)
             seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
@@ -341,6 +352,9 @@ def main() -> None:
                 seeds,
                 args.jobs,
             )
+    if set(settings) != set(SETTINGS):
+        print(f"trained {settings} into {runs_dir}; the tables need both settings (--reuse)")
+        return
 
     results = [
         Result(env, setting, find_runs(runs_dir / sweep_name(env, setting)))
