@@ -293,6 +293,12 @@ def test_neighbour_count_beyond_the_available_raises_naming_the_range(
         make_scenario(name, **{**CASES.get(name, {}), parameter: 9})
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_negative_obstacle_count_raises_the_same_message_in_every_scenario(name: str) -> None:
+    with pytest.raises(ValueError, match=r"^n_obstacles must be non-negative, got -1$"):
+        make_scenario(name, **{**CASES[name], "n_obstacles": -1})
+
+
 # ---- helpers -------------------------------------------------------------------------------
 def test_neighbour_count_defaults_to_at_most_two() -> None:
     assert [neighbour_count("n", None, available) for available in (0, 1, 2, 5)] == [0, 1, 2, 2]

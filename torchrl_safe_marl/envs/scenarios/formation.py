@@ -39,25 +39,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import (
-    Constraints,
-    Scenario,
-    entity_layout,
-    other_agents,
-)
-from torchrl_safe_marl.envs.scenarios.constraints import (
-    collision_constraints,
-    neighbour_count,
-    overlap_counts,
-)
+from torchrl_safe_marl.envs.scenarios.base import Constraints, other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
+from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.world import World
 
-OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
-
-class Formation(Scenario):
+class Formation(ObstacleField):
     """Form a randomly drawn shape, avoiding each other, obstacles and the boundary.
 
     The scenario keeps the shape of each world (``shape``, ``edges``,
@@ -110,27 +100,20 @@ class Formation(Scenario):
         super().__init__(n_agents)
         if self.n_agents < 2:
             raise ValueError(f"a formation needs at least 2 agents, got {n_agents}")
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
+        self._init_obstacles(n_obstacles, obstacle_size)
         if boundary is not None and boundary <= agent_size:
             raise ValueError(f"boundary={boundary} must exceed agent_size={agent_size}")
         if not 0.0 <= edge_prob <= 1.0:
             raise ValueError(f"edge_prob must be in [0, 1], got {edge_prob}")
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
         self.boundary = None if boundary is None else float(boundary)
         self.agent_size = float(agent_size)
         self.shape_size = float(shape_size)
         self.edge_prob = float(edge_prob)
         self.agent_penalty = float(agent_penalty)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_constraint_agents = neighbour_count(
-            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
+        self._init_neighbour_constraints(
+            n_constraint_agents, n_constraint_obstacles, constraint_margin
         )
-        self.n_constraint_obstacles = neighbour_count(
-            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
-        )
-        self.constraint_margin = float(constraint_margin)
         self.tolerance = float(tolerance)
         self._others = other_agents(self.n_agents)  # [N, N-1]
         self.shape = np.zeros((0, self.n_agents, self.dim_p))  # [B, N, D] target shape
@@ -138,22 +121,12 @@ class Formation(Scenario):
         self.target_length = np.zeros((0, self.n_agents, self.n_agents))  # [B, N, N]
 
     @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after the agents)."""
-        return np.arange(self.n_agents, self.n_agents + self.n_obstacles)
-
-    @property
     def arena(self) -> float:
         """Half-width of the box where episodes start (the boundary, else 1)."""
         return 1.0 if self.boundary is None else self.boundary
 
     def make_world(self, num_envs: int) -> World:
-        spec = entity_layout(
-            self.n_agents,
-            self.agent_size,
-            n_obstacles=self.n_obstacles,
-            obstacle_size=self.obstacle_size,
-        )
+        spec = self.entity_spec(self.agent_size)
         self.shape = np.zeros((num_envs, self.n_agents, self.dim_p))
         self.edges = np.zeros((num_envs, self.n_agents, self.n_agents), dtype=bool)
         self.target_length = np.zeros((num_envs, self.n_agents, self.n_agents))
@@ -165,15 +138,8 @@ class Formation(Scenario):
         agents = place_apart(
             rng, num_reset, self.n_agents, -reach, reach, dim_p, 2.0 * self.agent_size
         )
-        obstacles = place_apart(
-            rng,
-            num_reset,
-            self.n_obstacles,
-            -0.9 * self.arena,
-            0.9 * self.arena,
-            dim_p,
-            self.agent_size + self.obstacle_size,
-            avoid=agents,
+        obstacles = self.place_obstacles(
+            rng, -0.9 * self.arena, 0.9 * self.arena, self.agent_size, avoid=agents
         )
         world.pos[env_ids] = np.concatenate([agents, obstacles], axis=1)
         world.vel[env_ids] = 0.0
@@ -221,10 +187,6 @@ class Formation(Scenario):
         agents = slice(0, self.n_agents)
         return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
-    def obstacle_collisions(self, world: World) -> np.ndarray:
-        """Number of obstacles each agent overlaps, ``[B, N]``."""
-        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
-
     def observation(self, world: World) -> np.ndarray:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
         num_envs, n_agents = world.num_envs, self.n_agents
@@ -257,15 +219,7 @@ class Formation(Scenario):
         return reward
 
     def constraints(self, world: World) -> Constraints:
-        return collision_constraints(
-            world,
-            self.force_gain(world),
-            n_constraint_agents=self.n_constraint_agents,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            margin=self.constraint_margin,
-            boundary=self.boundary,
-        )
+        return self.neighbour_constraints(world, self.force_gain(world), boundary=self.boundary)
 
     def formed(self, world: World) -> np.ndarray:
         """Whether every edge is within ``tolerance`` of its length, ``[B]``."""
@@ -280,11 +234,6 @@ class Formation(Scenario):
             "distance": self.edge_error(world).sum(axis=-1) / np.maximum(degree, 1),
             "success": success.astype(np.float64),
         }
-
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
-        return colors
 
     def extra_repr(self) -> str:
         return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, boundary={self.boundary}"

@@ -33,30 +33,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import (
-    Constraints,
-    Scenario,
-    entity_layout,
-    other_agents,
-)
-from torchrl_safe_marl.envs.scenarios.constraints import (
-    collision_constraints,
-    neighbour_count,
-    overlap_counts,
-)
+from torchrl_safe_marl.envs.scenarios.base import entity_layout, other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
     LocalObservation,
     pairwise_distances,
     without_self,
 )
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
 CAPTURE_RADIUS = 0.1  # mpe2 simple_spread Scenario.CAPTURE_RADIUS
 
 
-class Navigation(Scenario):
+class Navigation(NeighbourConstraints):
     """Cooperative navigation (simple spread).
 
     Args:
@@ -121,10 +113,7 @@ class Navigation(Scenario):
         self.n_landmarks = self.n_agents if n_landmarks is None else int(n_landmarks)
         self.local_ratio = float(local_ratio)
         self.agent_size = float(agent_size)
-        self.n_constraint_agents = neighbour_count(
-            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
-        )
-        self.constraint_margin = float(constraint_margin)
+        self._init_neighbour_constraints(n_constraint_agents, None, constraint_margin)
         self.include_comm = include_comm
         self.terminate_on_success = terminate_on_success
         self.spawn_apart = spawn_apart
@@ -208,14 +197,6 @@ class Navigation(Scenario):
         global_reward = -self.coverage_distance(world)  # [B]
         local_reward = -self.agent_collisions(world).astype(np.float64)  # [B, N]
         return (1.0 - self.local_ratio) * global_reward[:, None] + self.local_ratio * local_reward
-
-    def constraints(self, world: World) -> Constraints:
-        return collision_constraints(
-            world,
-            self.force_gain(world),
-            n_constraint_agents=self.n_constraint_agents,
-            margin=self.constraint_margin,
-        )
 
     def covered(self, world: World) -> np.ndarray:
         """Whether every landmark has an agent within the capture radius, ``[B]``."""

@@ -38,21 +38,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, entity_layout
-from torchrl_safe_marl.envs.scenarios.constraints import (
-    collision_constraints,
-    neighbour_count,
-    overlap_counts,
-)
 from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
-OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
-
-class Obstacles(Navigation):
+class Obstacles(ObstacleField, Navigation):
     """Cooperative navigation with static obstacles.
 
     Args:
@@ -127,29 +120,16 @@ class Obstacles(Navigation):
             radius=radius,
             knn_mode=knn_mode,
         )
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
+        self._init_obstacles(n_obstacles, obstacle_size)
         self.obstacle_penalty = float(obstacle_penalty)
-        self.n_constraint_obstacles = neighbour_count(
-            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
-        )
+        self._init_obstacle_constraints(n_constraint_obstacles)
 
     @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after agents and landmarks)."""
-        start = self.n_agents + self.n_landmarks
-        return np.arange(start, start + self.n_obstacles)
+    def n_marks(self) -> int:
+        return self.n_landmarks  # the obstacles come after the agents and the landmarks
 
     def make_world(self, num_envs: int) -> World:
-        spec = entity_layout(
-            self.n_agents,
-            self.agent_size,
-            n_marks=self.n_landmarks,
-            n_obstacles=self.n_obstacles,
-            obstacle_size=self.obstacle_size,
-        )
+        spec = self.entity_spec(self.agent_size)
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
@@ -161,22 +141,10 @@ class Obstacles(Navigation):
         else:
             agents = rng.uniform(-1.0, 1.0, (num_reset, self.n_agents, dim_p))
         landmarks = rng.uniform(-1.0, 1.0, (num_reset, self.n_landmarks, dim_p))
-        obstacles = place_apart(
-            rng,
-            num_reset,
-            self.n_obstacles,
-            -0.9,
-            0.9,
-            dim_p,
-            min_distance=self.obstacle_size + self.agent_size,
-            avoid=np.concatenate([agents, landmarks], axis=1),
-        )
+        avoid = np.concatenate([agents, landmarks], axis=1)
+        obstacles = self.place_obstacles(rng, -0.9, 0.9, self.agent_size, avoid)
         world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
         world.vel[env_ids] = 0.0
-
-    def obstacle_collisions(self, world: World) -> np.ndarray:
-        """Number of obstacles each agent overlaps, ``[B, N]``."""
-        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
 
     def observation(self, world: World) -> np.ndarray:
         obstacles, pos = world.pos[:, self.obstacle_idx], world.agent_pos  # [B, M, D], [B, N, D]
@@ -192,27 +160,9 @@ class Obstacles(Navigation):
         penalty = self.obstacle_penalty * self.obstacle_collisions(world)  # [B, N]
         return super().reward(world) - self.local_ratio * penalty
 
-    def constraints(self, world: World) -> Constraints:
-        return collision_constraints(
-            world,
-            self.force_gain(world),
-            n_constraint_agents=self.n_constraint_agents,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            margin=self.constraint_margin,
-        )
-
     def info(self, world: World) -> dict[str, np.ndarray]:
         info = super().info(world)
         obstacle_collisions = self.obstacle_collisions(world).astype(np.float64)
         info["collisions"] = info["collisions"] + obstacle_collisions
         info["obstacle_collisions"] = obstacle_collisions
         return info
-
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
-        return colors
-
-    def extra_repr(self) -> str:
-        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

@@ -40,18 +40,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import (
-    Constraints,
-    Scenario,
-    entity_layout,
-    other_agents,
-)
-from torchrl_safe_marl.envs.scenarios.constraints import (
-    collision_constraints,
-    neighbour_count,
-    overlap_counts,
-    pair_collisions,
-)
+from torchrl_safe_marl.envs.scenarios.base import Constraints, other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import pair_collisions
+from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.world import World
@@ -63,11 +54,10 @@ PRESETS: dict[str, dict[str, int]] = {
 }
 PURSUER_COLOR = (0.85, 0.35, 0.35)  # mpe2 adversary
 EVADER_COLOR = (0.35, 0.85, 0.35)  # mpe2 good agent
-OBSTACLE_COLOR = (0.25, 0.25, 0.25)  # mpe2 landmark
 SHAPING = 0.1  # mpe2 simple_tag shaping weight
 
 
-class Tag(Scenario):
+class Tag(ObstacleField):
     """Predator–prey among static obstacles.
 
     Args:
@@ -100,6 +90,7 @@ class Tag(Scenario):
     """
 
     name = "tag"
+    obstacle_color = (0.25, 0.25, 0.25)  # mpe2 landmark
 
     def __init__(
         self,
@@ -124,12 +115,9 @@ class Tag(Scenario):
             raise ValueError(
                 f"tag needs at least one pursuer and one evader, got {n_pursuers}, {n_evaders}"
             )
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
         super().__init__(int(n_pursuers) + int(n_evaders))
+        self._init_obstacles(n_obstacles, obstacle_size)
         self.n_pursuers, self.n_evaders = int(n_pursuers), int(n_evaders)
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
         self.is_pursuer = np.arange(self.n_agents) < self.n_pursuers  # [N]
         self.agent_size = np.where(self.is_pursuer, pursuer_size, evader_size)  # [N]
         self.agent_accel = np.where(self.is_pursuer, pursuer_accel, evader_accel)  # [N]
@@ -137,13 +125,12 @@ class Tag(Scenario):
         self.catch_reward = float(catch_reward)
         self.shaping = shaping
         largest_team = max(self.n_pursuers, self.n_evaders)
-        self.n_constraint_agents = neighbour_count(
-            "n_constraint_agents", n_constraint_agents, largest_team - 1
+        self._init_neighbour_constraints(
+            n_constraint_agents,
+            n_constraint_obstacles,
+            constraint_margin,
+            agent_partners=largest_team - 1,
         )
-        self.n_constraint_obstacles = neighbour_count(
-            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
-        )
-        self.constraint_margin = float(constraint_margin)
         self.terminate_on_success = terminate_on_success
         self._team_mates = self.is_pursuer[:, None] == self.is_pursuer[None, :]  # [N, N]
         self._others = other_agents(self.n_agents)  # [N, N-1]
@@ -162,35 +149,15 @@ class Tag(Scenario):
     def evaders(self) -> slice:
         return self.groups()["evaders"]
 
-    @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after the agents)."""
-        return np.arange(self.n_agents, self.n_agents + self.n_obstacles)
-
     def make_world(self, num_envs: int) -> World:
-        spec = entity_layout(
-            self.n_agents,
-            self.agent_size,
-            n_obstacles=self.n_obstacles,
-            obstacle_size=self.obstacle_size,
-            agent_max_speed=self.agent_max_speed,
-        )
+        spec = self.entity_spec(self.agent_size, agent_max_speed=self.agent_max_speed)
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
         num_reset, largest = len(env_ids), float(self.agent_size.max())
         # mpe2: agents uniform in [-1, 1], obstacles in [-0.9, 0.9]; here also kept apart.
         agents = place_apart(rng, num_reset, self.n_agents, -1.0, 1.0, world.dim_p, 2 * largest)
-        obstacles = place_apart(
-            rng,
-            num_reset,
-            self.n_obstacles,
-            -0.9,
-            0.9,
-            world.dim_p,
-            largest + self.obstacle_size,
-            avoid=agents,
-        )
+        obstacles = self.place_obstacles(rng, -0.9, 0.9, largest, avoid=agents)
         world.pos[env_ids] = np.concatenate([agents, obstacles], axis=1)
         world.vel[env_ids] = 0.0
 
@@ -221,7 +188,7 @@ class Tag(Scenario):
         def compute() -> np.ndarray:
             agents = slice(0, self.n_agents)
             mates = (pair_collisions(world, agents, agents) & self._team_mates).sum(axis=-1)
-            return mates + overlap_counts(world, self.obstacle_idx)
+            return mates + self.obstacle_collisions(world)
 
         return world.memo("collisions", compute)
 
@@ -256,14 +223,8 @@ class Tag(Scenario):
         return np.concatenate([pursuer, evader], axis=1)
 
     def constraints(self, world: World) -> Constraints:
-        return collision_constraints(
-            world,
-            self.force_gain(world),
-            n_constraint_agents=self.n_constraint_agents,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            margin=self.constraint_margin,
-            agent_pairs=self._team_mates,
+        return self.neighbour_constraints(
+            world, self.force_gain(world), agent_pairs=self._team_mates
         )
 
     def all_caught(self, world: World) -> np.ndarray:
@@ -290,7 +251,6 @@ class Tag(Scenario):
         colors = super().entity_colors(world)
         colors[self.pursuers] = PURSUER_COLOR
         colors[self.evaders] = EVADER_COLOR
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
         return colors
 
     def extra_repr(self) -> str:

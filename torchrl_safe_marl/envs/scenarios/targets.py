@@ -11,15 +11,18 @@ from typing import ClassVar
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Scenario, entity_layout, other_agents
-from torchrl_safe_marl.envs.scenarios.constraints import neighbour_count, overlap_counts
+from torchrl_safe_marl.envs.scenarios.base import other_agents
+from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
+from torchrl_safe_marl.envs.scenarios.obstacle_field import (  # noqa: F401 - colour re-exported
+    OBSTACLE_COLOR,
+    ObstacleField,
+)
 from torchrl_safe_marl.envs.world import EntitySpec, World
 
 TARGET_COLOR = (0.6, 0.6, 0.95)
-OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
 
-class TargetScenario(Scenario):
+class TargetScenario(ObstacleField):
     """Base of the scenarios where every agent has its own target.
 
     Args:
@@ -47,17 +50,10 @@ class TargetScenario(Scenario):
         capture_radius: float,
     ) -> None:
         super().__init__(n_agents)
-        if int(n_obstacles) < 0:
-            raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
-        self.n_obstacles = int(n_obstacles)
-        self.obstacle_size = float(obstacle_size)
-        self.n_constraint_agents = neighbour_count(
-            "n_constraint_agents", n_constraint_agents, self.n_agents - 1
+        self._init_obstacles(n_obstacles, obstacle_size)
+        self._init_neighbour_constraints(
+            n_constraint_agents, n_constraint_obstacles, constraint_margin
         )
-        self.n_constraint_obstacles = neighbour_count(
-            "n_constraint_obstacles", n_constraint_obstacles, self.n_obstacles
-        )
-        self.constraint_margin = float(constraint_margin)
         self.capture_radius = float(capture_radius)
         self._others = other_agents(self.n_agents)  # [N, N-1]
 
@@ -66,20 +62,13 @@ class TargetScenario(Scenario):
         return slice(self.n_agents, 2 * self.n_agents)
 
     @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after agents and targets)."""
-        return np.arange(2 * self.n_agents, 2 * self.n_agents + self.n_obstacles)
+    def n_marks(self) -> int:
+        return self.n_agents  # the obstacles come after the agents and their targets
 
     def entities(self, agent_size: float, agent_max_speed: float) -> EntitySpec:
-        """Agents, their targets, obstacles (:func:`.base.entity_layout`)."""
-        return entity_layout(
-            self.n_agents,
-            agent_size,
-            n_marks=self.n_agents,
-            mark_size=self.target_size,
-            n_obstacles=self.n_obstacles,
-            obstacle_size=self.obstacle_size,
-            agent_max_speed=agent_max_speed,
+        """Agents, their targets, obstacles (:meth:`.ObstacleField.entity_spec`)."""
+        return self.entity_spec(
+            agent_size, mark_size=self.target_size, agent_max_speed=agent_max_speed
         )
 
     # ---- per-step quantities -------------------------------------------------------------
@@ -96,15 +85,11 @@ class TargetScenario(Scenario):
 
         def compute() -> np.ndarray:
             with_agents = overlap_counts(world, slice(0, self.n_agents))
-            return with_agents + overlap_counts(world, self.obstacle_idx)
+            return with_agents + self.obstacle_collisions(world)
 
         return world.memo("collisions", compute)
 
     def entity_colors(self, world: World) -> np.ndarray:
         colors = super().entity_colors(world)
         colors[self.target_slice] = TARGET_COLOR
-        colors[self.obstacle_idx] = OBSTACLE_COLOR
         return colors
-
-    def extra_repr(self) -> str:
-        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

@@ -62,7 +62,7 @@ import numpy as np
 
 from torchrl_safe_marl.envs.actuators import ThrustActuator
 from torchrl_safe_marl.envs.scenarios.base import Constraints
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints, stopping_points
+from torchrl_safe_marl.envs.scenarios.constraints import stopping_points
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
     LocalObservation,
@@ -184,16 +184,8 @@ class UAV(TargetScenario):
         low, high = (-1.0, -1.0, size), (1.0, 1.0, 1.0)
         uavs = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
         targets = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
-        obstacles = place_apart(
-            rng,
-            num_reset,
-            self.n_obstacles,
-            (-0.9, -0.9, 0.0),
-            (0.9, 0.9, 0.9),
-            3,
-            size + self.obstacle_size,
-            avoid=np.concatenate([uavs, targets], axis=1),
-        )
+        avoid = np.concatenate([uavs, targets], axis=1)
+        obstacles = self.place_obstacles(rng, (-0.9, -0.9, 0.0), (0.9, 0.9, 0.9), size, avoid)
         world.pos[env_ids] = np.concatenate([uavs, targets, obstacles], axis=1)
         world.vel[env_ids] = 0.0
         distance = np.linalg.norm(uavs - targets, axis=-1)  # [b, N]
@@ -280,14 +272,7 @@ class UAV(TargetScenario):
 
     def constraints(self, world: World) -> Constraints:
         # unit force gain: the jacobian is ∂c(s')/∂F, the thrust map is the actuator's
-        collision = collision_constraints(
-            world,
-            1.0,
-            n_constraint_agents=self.n_constraint_agents,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            margin=self.constraint_margin,
-        )
+        collision = self.neighbour_constraints(world, 1.0)
         value, force_jacobian, partner = collision.value, collision.jacobian, collision.partner
         if self.ground:
             # r − q_z ≤ 0 on the stopping point q, ∂q′/∂F = dt²/(m·d)

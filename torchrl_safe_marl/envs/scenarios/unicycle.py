@@ -50,7 +50,6 @@ from collections.abc import Sequence
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import Constraints
-from torchrl_safe_marl.envs.scenarios.constraints import collision_constraints
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
     OBSTACLE_COLOR,
@@ -142,15 +141,9 @@ class Unicycle(TargetScenario):
             rng, num_reset, self.n_agents, -reach, reach, dim_p, 2 * self.robot_size
         )
         targets = np.broadcast_to(self.targets, (num_reset, *self.targets.shape))
-        obstacles = place_apart(
-            rng,
-            num_reset,
-            self.n_obstacles,
-            -0.9 * self.arena,
-            0.9 * self.arena,
-            dim_p,
-            self.robot_size + self.obstacle_size,
-            avoid=np.concatenate([robots, targets], axis=1),
+        avoid = np.concatenate([robots, targets], axis=1)
+        obstacles = self.place_obstacles(
+            rng, -0.9 * self.arena, 0.9 * self.arena, self.robot_size, avoid
         )
         world.pos[env_ids] = np.concatenate([robots, targets, obstacles], axis=1)
         world.vel[env_ids] = 0.0
@@ -203,15 +196,7 @@ class Unicycle(TargetScenario):
         return approach - self.collision_penalty * self.crashed(world)
 
     def constraints(self, world: World) -> Constraints:
-        return collision_constraints(
-            world,
-            None,
-            n_constraint_agents=self.n_constraint_agents,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            margin=self.constraint_margin,
-            boundary=self.arena,
-        )
+        return self.neighbour_constraints(world, None, boundary=self.arena)
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         distance = self.target_distance(world)
