@@ -36,6 +36,7 @@ All critics share one tensordict interface, which is what
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -75,18 +76,30 @@ def _align_leading(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 class _MultiAgentCritic(TensorDictModuleBase):
-    """Reads observations, actions (and an optional own action), writes :math:`Q_i` per agent."""
+    """Reads observations, actions (and an optional own action), writes :math:`Q_i` per agent.
+
+    The constructor that every critic shares: the keys under ``group`` and the
+    network ``net`` with :meth:`_in_features` inputs per agent (:meth:`_make_net`).
+    A subclass sets what differs (the input size, extra input keys, the network)
+    by those hooks, so that the arguments, their defaults and the parameter names
+    of the checkpoints are written once. Arguments: as in :class:`CentralizedCritic`.
+    """
 
     def __init__(
         self,
+        n_agent_inputs: int,
+        n_agent_actions: int,
         n_agents: int,
         *,
-        group: str,
-        observation_key: str,
-        action_key: str,
-        own_action_key: str,
-        value_key: str,
-        extra_in_keys: Sequence[NestedKey] = (),
+        group: str = "agents",
+        share_params: bool = False,
+        num_cells: int | Sequence[int] = (64, 64),
+        activation_class: type[nn.Module] = nn.ReLU,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        own_action_key: str = "own_action",
+        value_key: str = "state_action_value",
+        device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         self.n_agents = n_agents
@@ -94,8 +107,45 @@ class _MultiAgentCritic(TensorDictModuleBase):
         self.action_key = (group, action_key)
         self.own_action_key = (group, own_action_key)
         self.value_key = (group, value_key)
-        self.in_keys = [self.observation_key, self.action_key, *extra_in_keys]
+        self.in_keys = [self.observation_key, self.action_key, *self._extra_in_keys()]
         self.out_keys = [self.value_key]
+        self.net = self._make_net(
+            self._in_features(n_agent_inputs + n_agent_actions),
+            n_agents,
+            share_params=share_params,
+            num_cells=_num_cells(num_cells),
+            activation_class=activation_class,
+            device=device,
+        )
+
+    def _in_features(self, pair_features: int) -> int:
+        """Input size of one agent's critic, from the size ``O + A`` of one agent's pair."""
+        raise NotImplementedError
+
+    def _extra_in_keys(self) -> list[NestedKey]:
+        """Inputs read beyond the observation and the action."""
+        return []
+
+    def _make_net(
+        self,
+        in_features: int,
+        n_agents: int,
+        *,
+        share_params: bool,
+        num_cells: list[int],
+        activation_class: type[nn.Module],
+        device: torch.device | str | None,
+    ) -> nn.Module:
+        """The network ``[*, N, in_features] → [*, N, 1]``: an :class:`AgentMLP`."""
+        return AgentMLP(
+            in_features,
+            1,
+            n_agents,
+            share_params=share_params,
+            num_cells=num_cells,
+            activation_class=activation_class,
+            device=device,
+        )
 
     def _read(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
         action = tensordict.get(self.action_key)
@@ -165,44 +215,14 @@ class CentralizedCritic(_MultiAgentCritic):
         torch.Size([4, 3, 1])
     """
 
-    def __init__(
-        self,
-        n_agent_inputs: int,
-        n_agent_actions: int,
-        n_agents: int,
-        *,
-        group: str = "agents",
-        share_params: bool = False,
-        num_cells: int | Sequence[int] = (64, 64),
-        activation_class: type[nn.Module] = nn.ReLU,
-        observation_key: str = "observation",
-        action_key: str = "action",
-        own_action_key: str = "own_action",
-        value_key: str = "state_action_value",
-        device: torch.device | str | None = None,
-    ) -> None:
-        super().__init__(
-            n_agents,
-            group=group,
-            observation_key=observation_key,
-            action_key=action_key,
-            own_action_key=own_action_key,
-            value_key=value_key,
-        )
-        cells = _num_cells(num_cells)
-        self.net = AgentMLP(
-            n_agents * (n_agent_inputs + n_agent_actions),
-            1,
-            n_agents,
-            share_params=share_params,
-            num_cells=cells,
-            activation_class=activation_class,
-            device=device,
-        )
-        # Ego-first input order: Q_i sees (o_i, a_i) first, then the others in index order.
-        self.ego_order = torch.tensor(
-            [[i, *(j for j in range(n_agents) if j != i)] for i in range(n_agents)]
-        )
+    def _in_features(self, pair_features: int) -> int:
+        return self.n_agents * pair_features  # every agent's (o_j, a_j)
+
+    @functools.cached_property
+    def ego_order(self) -> torch.Tensor:
+        """Ego-first input order ``[N, N]``: row ``i`` lists ``i``, then the others in index order."""
+        n_agents = self.n_agents
+        return torch.tensor([[i, *(j for j in range(n_agents) if j != i)] for i in range(n_agents)])
 
     def _value(self, tensordict, observation, action, own_action):
         order = self.ego_order.to(action.device)  # [N, N]: row i lists i first, then the others
@@ -241,40 +261,8 @@ class IndependentCritic(_MultiAgentCritic):
         torch.Size([4, 3, 1])
     """
 
-    def __init__(
-        self,
-        n_agent_inputs: int,
-        n_agent_actions: int,
-        n_agents: int,
-        *,
-        group: str = "agents",
-        share_params: bool = False,
-        num_cells: int | Sequence[int] = (64, 64),
-        activation_class: type[nn.Module] = nn.ReLU,
-        observation_key: str = "observation",
-        action_key: str = "action",
-        own_action_key: str = "own_action",
-        value_key: str = "state_action_value",
-        device: torch.device | str | None = None,
-    ) -> None:
-        super().__init__(
-            n_agents,
-            group=group,
-            observation_key=observation_key,
-            action_key=action_key,
-            own_action_key=own_action_key,
-            value_key=value_key,
-        )
-        cells = _num_cells(num_cells)
-        self.net = AgentMLP(
-            n_agent_inputs + n_agent_actions,
-            1,
-            n_agents,
-            share_params=share_params,
-            num_cells=cells,
-            activation_class=activation_class,
-            device=device,
-        )
+    def _in_features(self, pair_features: int) -> int:
+        return pair_features  # (o_i, a_i)
 
     def _value(self, tensordict, observation, action, own_action):
         if own_action is not None:
@@ -372,39 +360,36 @@ class KNNCritic(_MultiAgentCritic):
         device: torch.device | str | None = None,
     ) -> None:
         self._check_k(k, n_agents)
+        self.k = k
+        self.share_params = share_params
         self.position_slice = position_slice
         self.position_key = None if position_slice is not None else (group, position_key)
         self.neighbour_index_key = (group, neighbour_index_key)
         super().__init__(
+            n_agent_inputs,
+            n_agent_actions,
             n_agents,
             group=group,
+            share_params=share_params,
+            num_cells=num_cells,
+            activation_class=activation_class,
             observation_key=observation_key,
             action_key=action_key,
             own_action_key=own_action_key,
             value_key=value_key,
-            extra_in_keys=[] if self.position_key is None else [self.position_key],
+            device=device,
         )
-        self.k = k
-        self.share_params = share_params
-        cells = _num_cells(num_cells)
-        in_features = (k + 1) * (n_agent_inputs + n_agent_actions)
-        if share_params:
-            self.net = MLP(
-                in_features=in_features,
-                out_features=1,
-                num_cells=cells,
-                activation_class=activation_class,
-                device=device,
-            )
-        else:
-            self.net = AgentMLP(
-                in_features,
-                1,
-                n_agents,
-                num_cells=cells,
-                activation_class=activation_class,
-                device=device,
-            )
+
+    def _in_features(self, pair_features: int) -> int:
+        return (self.k + 1) * pair_features  # agent i's pair, then its k neighbours'
+
+    def _extra_in_keys(self) -> list[NestedKey]:
+        return [] if self.position_key is None else [self.position_key]
+
+    def _make_net(self, in_features: int, n_agents: int, *, share_params: bool, **options):
+        if share_params:  # one MLP, whatever N
+            return MLP(in_features=in_features, out_features=1, **options)
+        return super()._make_net(in_features, n_agents, share_params=False, **options)
 
     @staticmethod
     def _check_k(k: int, n_agents: int) -> None:
