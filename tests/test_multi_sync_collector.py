@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from torchrl_safe_marl.algorithms import MADDPG
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
 
@@ -27,9 +28,9 @@ def test_workers_have_their_own_seeds_and_receive_the_policy_weights() -> None:
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     env = builders.build_env(cfg, seed=cfg.seed)
-    actor = builders.build_actor(cfg, env)
-    policy = builders.build_policy(actor, builders.build_exploration(cfg, env, actor))
-    collector = builders.build_collector(cfg, env, policy, frames_done=0)
+    algorithm = MADDPG(cfg, env)
+    actor = algorithm.actor
+    collector = builders.build_collector(cfg, env, algorithm.collection_policy, frames_done=0)
     try:
         batches = []
         for batch in collector:

@@ -9,6 +9,7 @@ import torch
 from app_config import compose_config
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from torchrl_safe_marl.algorithms import Reinforce
 from torchrl_safe_marl.report import read_scalars
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
@@ -98,7 +99,7 @@ def test_evaluate_app_reads_a_reinforce_checkpoint(tmp_path: Path) -> None:
 def test_evaluation_is_deterministic_and_collection_samples() -> None:
     cfg = compose_config(TINY)
     env = builders.build_env(cfg, seed=0)
-    actor = builders.build_stochastic_actor(cfg, env)
+    actor = Reinforce(cfg, env).actor
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         first = actor(td.clone())["agents", "action"]

@@ -14,6 +14,7 @@ from app_config import CONF, compose_config
 from test_train_app import TINY
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 
+from torchrl_safe_marl.algorithms import MADDPG, maddpg
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders, replay
 from torchrl_safe_marl.training.config import ConfigError
@@ -21,15 +22,19 @@ from torchrl_safe_marl.training.config import ConfigError
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
+def _keys(env) -> list:
+    """What MADDPG stores of a frame of ``env``."""
+    return MADDPG.replay_keys(builders.agents_of(env))
+
+
 def _filled_buffer(overrides: list[str], frames: int = 60):
     """A replay buffer of the run that ``overrides`` configure, holding ``frames`` frames."""
     cfg = compose_config(["env.num_envs=4", f"buffer.size={frames}", *overrides])
     env = builders.build_env(cfg, seed=0)
-    buffer = builders.build_replay_buffer(cfg, env)
+    buffer = builders.build_replay_buffer(cfg, env, _keys(env))
     with torch.no_grad():
         episodes = env.rollout(frames // 4, break_when_any_done=False)  # [4, frames / 4]
-    group = builders.agents_of(env).group
-    buffer.extend(builders.replay_transitions(episodes, builders.replay_keys(env), group))
+    buffer.extend(MADDPG(cfg, env).process_batch(episodes))
     assert len(buffer) == frames
     return env, buffer
 
@@ -48,13 +53,13 @@ def _allocated_bytes(buffer) -> int:
 )
 def test_bytes_per_frame_estimate_equals_the_bytes_of_a_filled_storage(overrides):
     env, buffer = _filled_buffer(overrides)
-    estimate = replay.frame_bytes(env, builders.replay_keys(env))
+    estimate = replay.frame_bytes(env, _keys(env))
     assert _allocated_bytes(buffer) == estimate * buffer.storage.max_size
 
 
 def test_bytes_per_frame_counts_the_next_entries():
     env = builders.build_env(compose_config(["env.num_envs=2"]), seed=0)
-    keys = builders.replay_keys(env)
+    keys = _keys(env)
     without_next = [key for key in keys if key[0] != "next"]
     observation = env.observation_spec["agents", "observation"].shape[-1]
     position = env.observation_spec["agents", "position"].shape[-1]
@@ -69,10 +74,10 @@ def test_oversized_buffer_fails_naming_buffer_size_before_any_allocation(monkeyp
     monkeypatch.setattr(replay, "available_memory", lambda device="cpu": memory)
     allocations, networks = [], []
     monkeypatch.setattr(LazyTensorStorage, "_init", lambda self, data: allocations.append(data))
-    monkeypatch.setattr(builders, "build_actor", lambda *args: networks.append(args))
+    monkeypatch.setattr(maddpg, "make_actor", lambda *args, **kwargs: networks.append(args))
     cfg = compose_config([*TINY, "buffer.size=1000000"], tmp_path)
     env = builders.build_env(cfg, seed=0)
-    bytes_per_frame = replay.frame_bytes(env, builders.replay_keys(env))
+    bytes_per_frame = replay.frame_bytes(env, _keys(env))
     largest = int(memory * replay.USABLE_FRACTION) // bytes_per_frame
     expected = (
         f"buffer.size=1000000 needs {bytes_per_frame * 1e6 / 1e9:.2g} GB of memory for the "
@@ -89,13 +94,13 @@ def test_oversized_buffer_fails_naming_buffer_size_before_any_allocation(monkeyp
 def test_buffer_that_fits_passes_the_check(monkeypatch):
     cfg = compose_config(["buffer.size=1000"])
     env = builders.build_env(cfg, seed=0)
-    bytes_per_frame = replay.frame_bytes(env, builders.replay_keys(env))
+    bytes_per_frame = replay.frame_bytes(env, _keys(env))
     room = int(1000 * bytes_per_frame / replay.USABLE_FRACTION) + 1
     monkeypatch.setattr(replay, "available_memory", lambda device="cpu": room)
-    assert builders.build_replay_buffer(cfg, env).storage.max_size == 1000
+    assert builders.build_replay_buffer(cfg, env, _keys(env)).storage.max_size == 1000
     monkeypatch.setattr(replay, "available_memory", lambda device="cpu": room - 2)
     with pytest.raises(ConfigError, match="largest buffer.size that fits is 999"):
-        builders.build_replay_buffer(cfg, env)
+        builders.build_replay_buffer(cfg, env, _keys(env))
 
 
 def test_oversized_memmap_buffer_fails_on_the_free_disk_of_its_scratch_dir(monkeypatch, tmp_path):
@@ -154,8 +159,8 @@ def test_memmap_scratch_dir_must_be_new_or_empty(tmp_path):
 def test_memmap_buffer_trains_with_its_files_in_the_scratch_dir(monkeypatch, tmp_path):
     buffers = []
 
-    def build_and_keep(cfg, env=None):
-        buffers.append(build_replay_buffer(cfg, env))
+    def build_and_keep(cfg, env=None, keys=None):
+        buffers.append(build_replay_buffer(cfg, env, keys))
         return buffers[-1]
 
     build_replay_buffer = builders.build_replay_buffer

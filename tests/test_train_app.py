@@ -13,6 +13,7 @@ from app_config import CONF, compose_config
 from torch.utils.tensorboard import SummaryWriter
 
 from torchrl_safe_marl import evaluate, report
+from torchrl_safe_marl.algorithms import MADDPG
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
@@ -66,7 +67,7 @@ def test_every_env_config_builds_its_env(option: str) -> None:
         (["critic=centralized", "+critic.k=2"], "critic.k: not a parameter of critic=centralized"),
         (["critic=knn", "+critic.num_cell=[8]"], "critic.num_cell: not a parameter of critic=knn"),
         (["+critic.group=robots"], "critic.group: not a parameter"),
-        (["algo=iddpg"], "critic=independent"),
+        (["algo=iddpg", "critic=centralized"], "critic=independent"),
         (["env.scenario=spread"], "env.scenario='spread'"),
         (["collector.frames_per_batch=1001"], "collector.frames_per_batch"),
         (["algo.gamma=1.5"], "algo.gamma"),
@@ -262,15 +263,21 @@ def test_safety_layer_run_logs_interventions_and_corrections(tmp_path: Path) -> 
     assert (scalars / "intervention_rate.csv").is_file() and (scalars / "correction.csv").is_file()
 
 
+LAYER = ["safety=layer", "env.num_envs=8", "safety.margin=0.5"]
+
+
 def _rollout_through_the_layer() -> tuple:
     """Ten steps of 8 worlds with the noisy policy and a layer that intervenes often."""
-    cfg = compose_config(["safety=layer", "env.num_envs=8", "safety.margin=0.5"])
+    cfg = compose_config(LAYER)
     env = builders.build_env(cfg, seed=0)
-    actor = builders.build_actor(cfg, env)
-    policy = builders.build_policy(
-        actor, builders.build_exploration(cfg, env, actor), builders.build_safety(cfg, env)
-    )
-    return env, env.rollout(10, policy)
+    algorithm = MADDPG(cfg, env, builders.build_safety(cfg, env))
+    return env, env.rollout(10, algorithm.collection_policy)
+
+
+def _stored(env, rollout, *overrides: str):
+    """What MADDPG configured with ``overrides`` stores of ``rollout``."""
+    cfg = compose_config([*LAYER, *overrides])
+    return MADDPG(cfg, env, builders.build_safety(cfg, env)).process_batch(rollout)
 
 
 def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
@@ -297,8 +304,8 @@ def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
 ) -> None:
     env, rollout = _rollout_through_the_layer()
     assert rollout["agents", "safety", "intervened"].any()
-    keys = builders.replay_keys(env)
-    transitions = builders.replay_transitions(rollout, keys, "agents", critic_action)
+    keys = MADDPG.replay_keys(builders.agents_of(env))
+    transitions = _stored(env, rollout, f"safety.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(
         transitions["agents", "action"], rollout["agents", stored].reshape(-1, 3, 2)
@@ -307,9 +314,8 @@ def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
 
 def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> None:
     env, rollout = _rollout_through_the_layer()
-    keys = builders.replay_keys(env)
-    plain = builders.replay_transitions(rollout, keys, "agents")
-    charged = builders.replay_transitions(rollout, keys, "agents", correction_penalty=2.0)
+    plain = _stored(env, rollout, "safety.correction_penalty=0")
+    charged = _stored(env, rollout, "safety.correction_penalty=2.0")
     correction = rollout["agents", "safety", "correction"].reshape(-1, 3, 1)
     assert (correction > 0).any()
     torch.testing.assert_close(

@@ -15,6 +15,10 @@ safety layer of ``conf/safety/layer.yaml``, whatever the run trained with: ``ana
 for the env's own constraint jacobian, or the path of a saved learned model, a run's
 ``constraint_model.pt``; it answers "would the layer alone have made this policy safe?";
 or ``off``, without the layer the run trained behind: what has its policy itself learned?).
+
+The world it tests in takes the same ``env.*`` overrides as ``train`` (``env.n_agents=5``,
+``env.n_obstacles=3``, ``env.spawn_apart=true``), merged into the run's own config:
+a policy with local observations can be tested on more agents than it trained with.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.envs.rendering import render_frame
@@ -34,6 +39,8 @@ from torchrl_safe_marl.envs.scripted import NavigationController
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.config import ConfigError
+from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes, mean_of
 from torchrl_safe_marl.training.plots import plot_trajectories
 
@@ -53,13 +60,21 @@ TARGET_ACTOR_PREFIX = "target_actor_network_params."
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
+WORLD_OVERRIDES = ("env",)  # config groups of the run that an evaluation may change
+
+
 def parse_options(argv: list[str]) -> DictConfig:
-    """``key=value`` options over :data:`DEFAULTS`; unknown keys are an error naming them."""
+    """``key=value`` options over :data:`DEFAULTS`, and ``env.*`` overrides under ``world``;
+    unknown keys are an error naming them."""
     options = OmegaConf.from_dotlist(argv)
-    unknown = sorted(set(options) - set(DEFAULTS))
+    unknown = sorted(set(options) - set(DEFAULTS) - set(WORLD_OVERRIDES))
     if unknown:
-        raise SystemExit(f"unknown option(s) {unknown}; options are {sorted(DEFAULTS)}")
-    options = OmegaConf.merge(DEFAULTS, options)
+        raise SystemExit(
+            f"unknown option(s) {unknown}; options are {sorted(DEFAULTS)} and "
+            f"{', '.join(group + '.*' for group in WORLD_OVERRIDES)} overrides of the run's config"
+        )
+    world = {group: options.pop(group) for group in WORLD_OVERRIDES if group in options}
+    options = OmegaConf.merge(DEFAULTS, options, {"world": world})
     if options.checkpoint is None:
         raise SystemExit("give the checkpoint to evaluate: checkpoint=PATH")
     if options.layer is False:  # YAML reads ``layer=off`` as false
@@ -161,24 +176,29 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     cfg = OmegaConf.create(state["config"])
     out = Path(options.out or Path(cfg.run_dir) / "evaluation")
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(options.seed)
     adds_layer = options.layer not in (None, "off")
-    env = builders.build_env(
+    cfg = OmegaConf.merge(
         cfg,
-        seed=options.seed,
-        num_envs=options.episodes,
-        constraints=bool(cfg.safety.enabled) or adds_layer,
+        options.world,
+        {
+            "eval": {"episodes": options.episodes},
+            "env": {"constraints": bool(cfg.safety.enabled) or adds_layer},
+        },
     )
-    agents = builders.agents_of(env)
-    group, teams = agents.group, agents.teams
-    safety = builders.build_safety(cfg, env)
-    if cfg.algo.name == "reinforce":  # the stochastic policy; its mean is the evaluated action
-        actor = builders.build_stochastic_actor(cfg, env)
-        actor.load_state_dict(state["policy"])
-    else:
-        actor = builders.build_actor(cfg, env)
-        exploration = builders.build_exploration(cfg, env, actor)
-        builders.build_policy(actor, exploration, safety).load_state_dict(state["policy"])
+    try:
+        experiment = Experiment(cfg, training=False, eval_seed=options.seed)
+        experiment.load_policy(state)
+    except ConfigError as error:
+        raise SystemExit(f"config error: {error}") from None
+    except RuntimeError as error:  # a world override that changes the networks' sizes
+        raise SystemExit(
+            f"the checkpoint's networks do not fit the world of {OmegaConf.to_container(options.world)}: "
+            f"{str(error).splitlines()[0]}"
+        ) from None
+    torch.manual_seed(options.seed)
+    algorithm, env = experiment.algorithm, experiment.eval_env
+    group, teams = algorithm.agents.group, algorithm.agents.teams
+    actor, safety = algorithm.actor, algorithm.safety
     if options.actor == "target":
         actor.load_state_dict(target_actor_state(state, cfg.algo.name))
     if options.layer == "off":
@@ -188,7 +208,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     max_steps = cfg.env.max_steps
 
     policies = {
-        "checkpoint": builders.build_eval_policy(actor, safety),
+        "checkpoint": actor if safety is None else TensorDictSequential(actor, safety),
         "random": random_policy(env),
     }
     for team, members in teams.items():

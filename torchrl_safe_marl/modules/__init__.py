@@ -12,9 +12,11 @@ from torchrl_safe_marl.modules.critics import (
 from torchrl_safe_marl.modules.exploration import (
     EXPLORATION_KINDS,
     AdaptiveParamNoise,
+    ExplorationHooks,
     GaussianNoise,
     NoExploration,
     OrnsteinUhlenbeckNoise,
+    exploration_class,
     make_exploration,
 )
 
@@ -26,12 +28,14 @@ __all__ = [
     "AgentLinear",
     "AgentMLP",
     "CentralizedCritic",
+    "ExplorationHooks",
     "GaussianNoise",
     "IndependentCritic",
     "KNNCritic",
     "NoExploration",
     "OrnsteinUhlenbeckNoise",
     "action_bounds_from_spec",
+    "exploration_class",
     "make_actor",
     "make_critic",
     "make_exploration",

@@ -6,7 +6,10 @@ follow the actor in a :class:`~tensordict.nn.TensorDictSequential`; it changes
 default during collection) and is a no-op under
 ``set_exploration_type(ExplorationType.DETERMINISTIC)``. Its state (σ, counters)
 lives in buffers, so ``state_dict()`` checkpoints it; annealing goes through
-``step(frames)``; the current noise scale is exposed as ``sigma`` for logging.
+``step(frames)``; the current noise scale is exposed as ``sigma`` for logging. What a
+module needs of the training loop it declares (:class:`ExplorationHooks`): an actor with
+layer-norm hidden layers (``needs_layer_norm``), and a call after each round of
+gradient steps (``after_update(buffer)``).
 
 - ``"gaussian"``: :class:`GaussianNoise`, TorchRL's
   :class:`~torchrl.modules.AdditiveGaussianModule`,
@@ -22,12 +25,14 @@ lives in buffers, so ``state_dict()`` checkpoints it; annealing goes through
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import TensorSpec
+from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.modules.models.multiagent import MultiAgentNetBase
@@ -37,6 +42,7 @@ from torchrl_safe_marl.modules.agent_mlp import AgentLayerNorm
 __all__ = [
     "AdaptiveParamNoise",
     "EXPLORATION_KINDS",
+    "ExplorationHooks",
     "GaussianNoise",
     "NoExploration",
     "OrnsteinUhlenbeckNoise",
@@ -61,12 +67,26 @@ def _require(valid: bool, message: str) -> None:
         raise ValueError(message)
 
 
+class ExplorationHooks:
+    """What an exploration module asks of the training loop, declared rather than guessed.
+
+    ``needs_layer_norm``: the actor it follows must have layer-norm hidden layers (so
+    that one parameter-noise σ suits every layer). :meth:`after_update` is called with
+    the replay buffer after each round of gradient steps.
+    """
+
+    needs_layer_norm: ClassVar[bool] = False
+
+    def after_update(self, buffer: ReplayBuffer) -> None:
+        """Does nothing by default."""
+
+
 def _anneal_(value: torch.Tensor, init: torch.Tensor, end: torch.Tensor, num_steps: int, frames):
     """``frames`` linear annealing steps from ``init`` towards ``end`` at once, in place."""
     value.copy_(torch.maximum(end, value - frames * (init - end) / num_steps))
 
 
-class GaussianNoise(AdditiveGaussianModule):
+class GaussianNoise(ExplorationHooks, AdditiveGaussianModule):
     r"""Additive Gaussian action noise with a linearly annealed σ.
 
     .. math::
@@ -135,7 +155,7 @@ class GaussianNoise(AdditiveGaussianModule):
         _anneal_(self.sigma, self.sigma_init, self.sigma_end, self.annealing_num_steps, frames)
 
 
-class NoExploration(TensorDictModuleBase):
+class NoExploration(ExplorationHooks, TensorDictModuleBase):
     """Leaves the action as the actor wrote it; ``step`` and ``sigma`` exist for a uniform training loop.
 
     Keyword Args:
@@ -156,7 +176,7 @@ class NoExploration(TensorDictModuleBase):
         return tensordict
 
 
-class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
+class OrnsteinUhlenbeckNoise(ExplorationHooks, OrnsteinUhlenbeckProcessModule):
     r"""Temporally correlated action noise, reset at every episode start.
 
     .. math::
@@ -258,7 +278,7 @@ class OrnsteinUhlenbeckNoise(OrnsteinUhlenbeckProcessModule):
         _anneal_(self.eps, self.eps_init, self.eps_end, self.annealing_num_steps, frames)
 
 
-class AdaptiveParamNoise(TensorDictModuleBase):
+class AdaptiveParamNoise(ExplorationHooks, TensorDictModuleBase):
     r"""Adaptive parameter-space noise (Plappert et al. 2017, arXiv 1706.01905).
 
     The action is taken by a perturbed copy of the actor,
@@ -321,6 +341,8 @@ class AdaptiveParamNoise(TensorDictModuleBase):
         >>> bool(noise.sigma != 0.2)
         True
     """
+
+    needs_layer_norm = True
 
     def __init__(
         self,
@@ -417,6 +439,10 @@ class AdaptiveParamNoise(TensorDictModuleBase):
             return self._actor(tensordict)
 
     @torch.no_grad()
+    def after_update(self, buffer: ReplayBuffer) -> None:
+        """Adapts σ on a fresh sample of the replay buffer (:meth:`adapt`)."""
+        self.adapt(buffer.sample())
+
     def adapt(self, observations: TensorDictBase) -> torch.Tensor:
         r"""Adapts σ towards the target action-space distance δ.
 
@@ -472,12 +498,22 @@ def _none(spec, *, actor=None, action_key, is_init_key=None, **kwargs):
     return NoExploration(action_key=action_key, **kwargs)
 
 
+# kind: (class, builder from the action spec and the actor)
 EXPLORATION_KINDS = {
-    "gaussian": _gaussian,
-    "ou": _ou,
-    "param_noise": _param_noise,
-    "none": _none,
+    "gaussian": (GaussianNoise, _gaussian),
+    "ou": (OrnsteinUhlenbeckNoise, _ou),
+    "param_noise": (AdaptiveParamNoise, _param_noise),
+    "none": (NoExploration, _none),
 }
+
+
+def exploration_class(kind: str) -> type[ExplorationHooks]:
+    """The module class of ``kind``, to read what it declares before building it."""
+    if kind not in EXPLORATION_KINDS:
+        raise ValueError(
+            f"Unknown exploration kind {kind!r}; known kinds are {sorted(EXPLORATION_KINDS)}."
+        )
+    return EXPLORATION_KINDS[kind][0]
 
 
 def make_exploration(
@@ -518,10 +554,7 @@ def make_exploration(
         >>> spec = Bounded(-1.0, 1.0, shape=(3, 2))
         >>> policy = TensorDictSequential(actor, make_exploration("ou", actor, spec))
     """
-    if kind not in EXPLORATION_KINDS:
-        raise ValueError(
-            f"Unknown exploration kind {kind!r}; known kinds are {sorted(EXPLORATION_KINDS)}."
-        )
-    return EXPLORATION_KINDS[kind](
+    exploration_class(kind)  # an unknown kind fails here
+    return EXPLORATION_KINDS[kind][1](
         action_spec, actor=actor, action_key=action_key, is_init_key=is_init_key, **kwargs
     )

@@ -1,0 +1,108 @@
+"""What every algorithm of the app provides, so that one experiment runs them all.
+
+An algorithm (BenchMARL's ``benchmarl/algorithms/common.py`` is the model) builds,
+from the run's config and env, its policy for collection and for evaluation, its
+loss, target updater and optimisers. It owns :meth:`Algorithm.process_batch`, what a
+stored transition holds, and :meth:`Algorithm.update`, one gradient step;
+:class:`~torchrl_safe_marl.training.experiment.Experiment` does the rest (collect,
+store, evaluate, checkpoint) the same way for every algorithm.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+from torchrl_safe_marl.safety import SafetyLayer
+from torchrl_safe_marl.training.builders import Agents, agents_of
+from torchrl_safe_marl.training.update import gradient_step
+
+
+class Algorithm(ABC):
+    """The networks, loss and optimisers of one algorithm on one env.
+
+    Subclasses set :attr:`actor` (the policy network without exploration or safety
+    layer), :attr:`collection_policy`, :attr:`evaluation_policy`, :attr:`loss`,
+    :attr:`optimizers` and :attr:`target_updater` (or ``None``) in their constructor.
+
+    Args:
+        cfg (DictConfig): the run's config (``cfg.algo`` is this algorithm's).
+        env (EnvBase): the training env; its specs size the networks.
+        safety (SafetyLayer, optional): the safety layer the policies act through.
+    """
+
+    on_policy: ClassVar[bool] = False  # True: the update consumes the collected batch itself
+
+    actor: TensorDictModuleBase
+    loss: LossModule
+    optimizers: dict[str, torch.optim.Optimizer]
+    target_updater: SoftUpdate | None
+    collection_policy: TensorDictModuleBase
+    evaluation_policy: TensorDictModuleBase
+
+    def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
+        self.cfg = cfg
+        self.agents: Agents = agents_of(env)
+        self.safety = safety
+
+    @property
+    def random_warmup(self) -> bool:
+        """Whether the collector's uniformly random warm-up actions may be used.
+
+        They bypass the policy, and so a safety layer in it: with a layer the warm-up
+        frames are collected by the policy through the layer instead.
+        """
+        return self.safety is None
+
+    @classmethod
+    @abstractmethod
+    def replay_keys(cls, agents: Agents) -> list:
+        """The entries of a transition that :meth:`update` reads: what a stored frame holds
+        (a class method, so that the replay storage is sized before anything is built)."""
+
+    def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """The transitions of a collected ``[B, T]`` batch as the update reads them."""
+        return batch.select(*self.replay_keys(self.agents))
+
+    def update(self, data: TensorDictBase) -> dict[str, float]:
+        """One gradient step on ``data`` (a replay sample, or the batch when on-policy)."""
+        return gradient_step(
+            self.loss, self.optimizers, self.target_updater, data, self.cfg.algo.max_grad_norm
+        )
+
+    def after_collection(self, frames: int) -> None:
+        """Called once per collected batch of ``frames`` frames (noise annealing); nothing
+        by default."""
+        return None
+
+    def after_updates(self, buffer: ReplayBuffer | None) -> None:
+        """Called after each round of gradient steps, with the replay buffer if any; nothing
+        by default."""
+        return None
+
+    def round_stats(self, batch: TensorDictBase) -> dict[str, float]:
+        """Scalars of the algorithm to log for one round (e.g. the exploration scale)."""
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The networks, exploration state and optimisers, as a checkpoint stores them."""
+        return {
+            "loss": self.loss.state_dict(),
+            "policy": self.collection_policy.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.loss.load_state_dict(state["loss"])
+        self.collection_policy.load_state_dict(state["policy"])
+        for name, optimizer in self.optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])

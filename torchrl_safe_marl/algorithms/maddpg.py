@@ -1,0 +1,156 @@
+"""MADDPG and independent DDPG (Lowe et al. 2017), with or without the safety layer.
+
+Deterministic actors μ_i(o_i), an exploration module after them and, for
+Safe-MADDPG, the safety layer after the noise (so that exploration is safe too);
+critics of ``cfg.critic`` (centralized: MADDPG; independent: DDPG per agent;
+k-nearest-neighbour), :class:`~torchrl_safe_marl.objectives.MADDPGLoss` with a TD(0)
+target, soft target updates and one Adam optimiser each for actors and critics.
+``algo=iddpg`` is this class with the independent critic pinned by its config.
+"""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.objectives import ValueEstimators
+
+from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic, make_exploration
+from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
+from torchrl_safe_marl.safety import SafetyLayer
+from torchrl_safe_marl.training.builders import Agents
+from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError, config_section
+
+
+class MADDPG(Algorithm):
+    """Off-policy actor-critic on a replay buffer (see the module docstring)."""
+
+    def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
+        super().__init__(cfg, env, safety)
+        agents = self.agents
+        action_spec = env.full_action_spec[agents.group, "action"]
+        exploration = cfg.exploration
+        with config_section("algo"):
+            self.actor = make_actor(
+                agents.observation_dim,
+                agents.action_dim,
+                agents.n_agents,
+                group=agents.group,
+                share_params=cfg.algo.share_params,
+                num_cells=list(cfg.algo.num_cells),
+                layer_norm=exploration_class(exploration.kind).needs_layer_norm,
+                action_spec=action_spec,
+                write_preactivation=cfg.algo.policy_reg_coef > 0,
+                device=cfg.device,
+            )
+        with config_section("exploration"):
+            self.exploration = make_exploration(
+                exploration.kind,
+                self.actor,
+                action_spec,
+                action_key=(agents.group, "action"),
+                **{key: value for key, value in exploration.items() if key != "kind"},
+            )
+        layer = [] if safety is None else [safety]
+        self.collection_policy = TensorDictSequential(self.actor, self.exploration, *layer)
+        self.evaluation_policy = (
+            self.actor if safety is None else TensorDictSequential(self.actor, safety)
+        )
+        self.loss = MADDPGLoss(
+            self.actor,
+            self.critic(cfg, env),
+            group=agents.group,
+            others_actions=cfg.algo.others_actions,
+            policy_reg_coef=cfg.algo.policy_reg_coef,
+        )
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.algo.gamma)
+        self.target_updater = FusedSoftUpdate(self.loss, tau=cfg.algo.tau)
+        # fused: one kernel updates all of a network's parameters (the default loops)
+        self.optimizers = {
+            "actor": torch.optim.Adam(
+                self.loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor, fused=True
+            ),
+            "critic": torch.optim.Adam(
+                self.loss.value_network_params.values(True, True),
+                lr=cfg.algo.lr_critic,
+                fused=True,
+            ),
+        }
+        self.critic_action = cfg.safety.get("critic_action", "executed")
+        self.correction_penalty = cfg.safety.get("correction_penalty", 0.0)
+        if self.critic_action not in CRITIC_ACTIONS:
+            raise ConfigError(
+                f"safety.critic_action={self.critic_action!r} is unknown; "
+                f"known: {list(CRITIC_ACTIONS)}"
+            )
+
+    def critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
+        """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""
+        agents = self.agents
+        params = {key: value for key, value in cfg.critic.items() if key != "kind"}
+        params["num_cells"] = list(params["num_cells"])
+        with config_section("critic"):
+            return make_critic(
+                cfg.critic.kind,
+                agents.observation_dim,
+                agents.action_dim,
+                agents.n_agents,
+                group=agents.group,
+                device=cfg.device,
+                **params,
+            )
+
+    @classmethod
+    def replay_keys(cls, agents: Agents) -> list:
+        """Observation, action (and positions for the KNN critic), reward and done flags.
+
+        Constraint jacobians, metrics and exploration state make up most of a
+        collected frame and are not read by the update, so they are not stored.
+        """
+        group = agents.group
+        step = [(group, "observation"), (group, "action")]
+        if agents.has_position:
+            step.append((group, "position"))
+        nxt = [("next", key) for key in step if key[1] != "action"]
+        nxt += [("next", group, key) for key in ("reward", "done", "terminated")]
+        nxt += [("next", "done"), ("next", "terminated")]
+        return step + nxt
+
+    def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """The stored transitions, flattened, with the action the critic learns Q of.
+
+        With the safety layer the env executes a* = proj(ã) of the policy's proposal ã,
+        and ``critic_action`` says which of the two the critic learns Q of.
+        ``executed`` stores a*, as the seeds do. ``proposed`` stores ã under
+        ``(group, "action")``, so the layer is part of the environment the critic
+        learns: Q(o, ã) is the return of proposing ã, the same action the actor's
+        loss Q(o, μ(o)) and the target Q′(o′, μ′(o′)) evaluate. Stored a*, the critic
+        only ever sees safe actions, and nothing teaches it that a proposal driving
+        into a neighbour is bad while the layer catches it.
+
+        ``correction_penalty`` β > 0 stores the reward r − β‖a* − ã‖ (the evaluation
+        reward stays the env's): a proposal the layer has to move costs, so the
+        policy learns to propose safe actions itself.
+        """
+        group = self.agents.group
+        transitions = batch.select(*self.replay_keys(self.agents))
+        if self.critic_action == "proposed" and (group, "action_raw") in batch.keys(True):
+            transitions.set((group, "action"), batch.get((group, "action_raw")))
+        correction = batch.get((group, "safety", "correction"), None)
+        if self.correction_penalty and correction is not None:
+            reward = ("next", group, "reward")
+            transitions.set(reward, transitions.get(reward) - self.correction_penalty * correction)
+        return transitions.reshape(-1)
+
+    def after_collection(self, frames: int) -> None:
+        self.exploration.step(frames)
+
+    def after_updates(self, buffer: ReplayBuffer | None) -> None:
+        self.exploration.after_update(buffer)
+
+    def round_stats(self, batch: TensorDictBase) -> dict[str, float]:
+        return {"sigma": float(self.exploration.sigma)}
