@@ -24,12 +24,12 @@ class Constraints:
 
     Args:
         value: constraint values ``[B, N, K]``.
-        jacobian: first-order sensitivity ``∂c_k(s')/∂a_i`` of the next value to the
+        jacobian: first-order jacobian ``∂c_k(s')/∂a_i`` of the next value in the
             agent's own action, ``[B, N, K, A]``; ``None`` where the scenario has no
             analytic model (a learned model is then needed).
         partner: index of the other agent a constraint couples to (pairwise distance),
             ``-1`` for obstacles and boundaries, ``[B, N, K]``. The partner's
-            sensitivity is the negated jacobian row (pair distances are antisymmetric).
+            jacobian is the negated row (pair distances are antisymmetric).
         force_jacobian: ``∂c_k(s')/∂F_i`` ``[B, N, K, D]``, the sensitivity to the
             agent's control force, for scenarios whose force is not linear in the
             action (:meth:`Scenario.actuator` then maps actions to forces); ``None``
@@ -124,7 +124,7 @@ class Scenario(ABC):
 
     @abstractmethod
     def constraints(self, world: World) -> Constraints:
-        """Safety constraint values (and their analytic sensitivity where known)."""
+        """Safety constraint values (and their analytic jacobian where known)."""
 
     @abstractmethod
     def info(self, world: World) -> dict[str, np.ndarray]:

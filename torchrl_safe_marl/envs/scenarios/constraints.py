@@ -19,7 +19,7 @@ with ``σ`` of the stopping points' displacement:
 
     ∂c(s')/∂a_i = −(dt²/(m_i·d)) · σ · u_ijᵀ · ∂F_i/∂a_i,   u_ij = x(σ)/‖x(σ)‖,
 
-and the partner's sensitivity is the negated row. A pair at rest has a one-point path
+and the partner's jacobian is the negated row. A pair at rest has a one-point path
 and takes ``σ = 1``, the side on which a move towards the partner is predicted
 exactly (a move away changes ``c`` by ``d`` times as much). Obstacles are static (their path
 is a point); the boundary is a half-space, for which the stopping point is enough:
@@ -43,7 +43,7 @@ from torchrl_safe_marl.envs.scenarios.base import Constraints
 from torchrl_safe_marl.envs.world import World, as_slice, squared_norm
 
 _EPS = 1e-9
-ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero sensitivity
+ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero jacobian
 
 
 def neighbour_count(name: str, requested: int | None, available: int) -> int:
