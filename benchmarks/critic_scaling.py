@@ -19,9 +19,9 @@ size, the KNN parameter count is the same for every ``N`` with ``K = 3``.
 
 With ``--update``, prints instead the time of one whole MADDPG update of the
 training command ``train env.n_agents=N critic=knn critic.k=K`` (``--n-agents`` 50,
-``--k`` 3, ``--override`` for further config overrides): the loss, actors and critics
-built by ``training/builders.py`` from ``conf/``, and ``training/update.py``'s
-``gradient_step`` (loss, backward, clipping, both Adam steps, soft target update) on
+``--k`` 3, ``--override`` for further config overrides): the algorithm of ``algo``
+built from ``conf/`` (``torchrl_safe_marl/algorithms``) and its ``update`` (loss,
+backward, clipping, both Adam steps, soft target update) on
 a fixed minibatch of ``--batch-size`` transitions of random-action episodes of the
 env (wall and CPU time, median of ``--repeats`` updates after one warm-up), with
 the number of neighbour searches (``KNNCritic.neighbours`` calls) in one update.
@@ -51,10 +51,10 @@ from tensordict.nn import TensorDictModuleBase
 sys.path.insert(0, str(Path(__file__).parent))
 from timing import interleaved_rates, markdown_table  # noqa: E402
 
+from torchrl_safe_marl.algorithms import ALGORITHMS  # noqa: E402
 from torchrl_safe_marl.envs import ParticleEnv  # noqa: E402
 from torchrl_safe_marl.modules import KNNCritic, make_critic  # noqa: E402
 from torchrl_safe_marl.training import builders  # noqa: E402
-from torchrl_safe_marl.training.update import gradient_step  # noqa: E402
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -130,13 +130,10 @@ def update_step(overrides: list[str], batch_size: int, seed: int = 0) -> Callabl
         cfg = compose("config", overrides=["logger=none", *overrides])
     torch.manual_seed(seed)
     env = builders.build_env(cfg, seed=seed)
-    group = builders.agents_of(env).group
-    actor = builders.build_actor(cfg, env)
-    loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
-    optimizers = builders.build_optimizers(cfg, loss)
+    algorithm = ALGORITHMS[cfg.algo.name](cfg, env)
     with torch.no_grad():
         episodes = env.rollout(cfg.env.max_steps, break_when_any_done=False)  # random actions
-    transitions = builders.replay_transitions(episodes, builders.replay_keys(env), group)
+    transitions = algorithm.process_batch(episodes)
     if transitions.numel() < batch_size:
         raise SystemExit(
             f"--batch-size {batch_size} is more than the {transitions.numel()} frames of one "
@@ -146,7 +143,7 @@ def update_step(overrides: list[str], batch_size: int, seed: int = 0) -> Callabl
     batch = transitions[torch.randperm(transitions.numel(), generator=generator)[:batch_size]]
 
     def step() -> None:
-        gradient_step(loss, optimizers, target_updater, batch.clone(), cfg.algo.max_grad_norm)
+        algorithm.update(batch.clone())
 
     return step
 

@@ -18,11 +18,11 @@ Two measurements:
 * **The layer's share of a training round** with Safe-MADDPG as the app runs it
   (``safety=learned``: learned g(o; w_k) fitted first, QP, soft), on navigation
   (N=3, K=2) and obstacles (N=3, K=4) with the default run's sizes, built with
-  ``torchrl_safe_marl/training/builders.py`` from the Hydra config and run as
-  ``torchrl_safe_marl/train.py`` runs a round (collection with the policy, storing
-  the replay keys, the noise schedule, the gradient updates of the round and the
-  policy weight update, the episode and safety statistics; evaluation, logging and
-  checkpoints left out). The layer's calls (the constraint model and the projection)
+  the app's ``Experiment`` from the Hydra config, a round run by its
+  ``collect`` and ``train_round`` as ``torchrl_safe_marl/train.py`` runs one
+  (collection with the policy, the algorithm's ``process_batch`` into the buffer, the
+  noise schedule, the gradient updates of the round and the policy weight update,
+  the episode and safety statistics; evaluation, logging and checkpoints left out). The layer's calls (the constraint model and the projection)
   are timed by forward hooks on the layer inside every round. Rounds of the same
   run with ``safety=off`` (MADDPG) are interleaved with them, for the overhead.
   Target: the layer takes under 15 % of a round.
@@ -41,14 +41,15 @@ import argparse
 import math
 import statistics
 import sys
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, open_dict
+from tensordict import TensorDictBase
 from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -61,14 +62,12 @@ from torchrl_safe_marl.safety.projection import (  # noqa: E402
     joint_projection,
     qp_projection,
 )
-from torchrl_safe_marl.training import builders  # noqa: E402
-from torchrl_safe_marl.training.config import validate  # noqa: E402
+from torchrl_safe_marl.training.experiment import Experiment  # noqa: E402
 from torchrl_safe_marl.training.metrics import (  # noqa: E402
     completed_episodes,
     mean_of,
     safety_stats,
 )
-from torchrl_safe_marl.training.update import gradient_step  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 REGIMES = {"sparse": 0.025, "dense": 0.5}  # probability that a constraint is active at ã
@@ -234,40 +233,30 @@ class RoundTimes:
 
 
 class TrainingRound:
-    """The parts of a training run and one round of ``train.py``'s loop over them.
+    """One round of the app's :class:`Experiment` at a time, with its parts timed.
 
     With a safety layer, forward hooks time every call of the layer (its constraint
-    model and projection) within the round.
+    model and projection) within the round; the algorithm's gradient steps are timed
+    around its ``update``.
     """
 
     def __init__(self, cfg: DictConfig) -> None:
-        validate(cfg)
         if cfg.collector.get("kind", "sync") != "sync":
             raise ValueError("the layer is timed in this process: use the in-process collector")
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        self.cfg = cfg
-        env = builders.build_env(cfg, seed=cfg.seed)
-        self.group = builders.agents_of(env).group
-        actor = builders.build_actor(cfg, env)
-        self.exploration = builders.build_exploration(cfg, env, actor)
-        safety = None
-        if cfg.safety.enabled:
-            model, _ = builders.build_constraint_model(cfg, env, fit=True)
-            safety = builders.build_safety(cfg, env, model)
-        self.layer = Stopwatch()
-        if safety is not None:
-            safety.register_forward_pre_hook(self._layer_starts)
-            safety.register_forward_hook(self._layer_ends)
-        policy = builders.build_policy(actor, self.exploration, safety)
-        critic = builders.build_critic(cfg, env)
-        self.loss, self.target_updater = builders.build_loss(cfg, env, actor, critic)
-        self.optimizers = builders.build_optimizers(cfg, self.loss)
-        self.buffer = builders.build_replay_buffer(cfg)
-        self.collector = builders.build_collector(cfg, env, policy, frames_done=0)
-        self.batches = iter(self.collector)
-        self.stored_keys = builders.replay_keys(env)
-        self.frames = 0
+        self.experiment = Experiment(cfg)
+        algorithm = self.experiment.algorithm
+        self.group = algorithm.agents.group
+        self.layer, self.update = Stopwatch(), Stopwatch()
+        if algorithm.safety is not None:
+            algorithm.safety.register_forward_pre_hook(self._layer_starts)
+            algorithm.safety.register_forward_hook(self._layer_ends)
+        untimed_update = algorithm.update
+
+        def timed_update(data: TensorDictBase) -> dict[str, float]:
+            with self.update:
+                return untimed_update(data)
+
+        algorithm.update = timed_update
 
     def _layer_starts(self, *_: object) -> None:
         self.layer.__enter__()
@@ -276,45 +265,25 @@ class TrainingRound:
         self.layer.__exit__()
 
     def run(self) -> RoundTimes:
-        """Collect a batch, store it and, once the buffer is ready, run the round's updates."""
-        cfg = self.cfg
-        whole, collect, update = Stopwatch(), Stopwatch(), Stopwatch()
-        layer_before = self.layer.seconds
+        """Collect a batch, then store it and, once the buffer is ready, run the round's updates."""
+        whole, collect = Stopwatch(), Stopwatch()
+        layer_before, update_before = self.layer.seconds, self.update.seconds
         with whole:
             with collect:
-                batch = next(self.batches)
-            frames = batch.numel()
-            self.frames += frames
-            self.buffer.extend(batch.select(*self.stored_keys).reshape(-1))
-            self.exploration.step(frames)
-            if (
-                self.frames >= cfg.collector.init_random_frames
-                and len(self.buffer) >= cfg.buffer.batch_size
-            ):
-                with update:
-                    for _ in range(cfg.train.updates_per_batch):
-                        gradient_step(
-                            self.loss,
-                            self.optimizers,
-                            self.target_updater,
-                            self.buffer.sample(),
-                            cfg.algo.max_grad_norm,
-                        )
-                if hasattr(self.exploration, "adapt"):
-                    self.exploration.adapt(self.buffer.sample())
-                self.collector.update_policy_weights_()
+                batch = self.experiment.collect()
+            self.experiment.train_round(batch)
             mean_of(completed_episodes(batch, self.group))
             stats = safety_stats(batch, self.group)
         return RoundTimes(
             round_s=whole.seconds,
             collect_s=collect.seconds,
-            update_s=update.seconds,
+            update_s=self.update.seconds - update_before,
             layer_s=self.layer.seconds - layer_before,
             intervention_rate=stats.get("intervention_rate", float("nan")),
         )
 
     def close(self) -> None:
-        self.collector.shutdown()
+        self.experiment.close()
 
 
 def compose_config(overrides: list[str]) -> DictConfig:
@@ -322,7 +291,7 @@ def compose_config(overrides: list[str]) -> DictConfig:
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("config", overrides=["logger=none", "progress_bar=false", *overrides])
     with open_dict(cfg):
-        cfg.run_dir = "unused"
+        cfg.run_dir = tempfile.mkdtemp(prefix="safety_cost_")  # the fitted constraint model
     return cfg
 
 

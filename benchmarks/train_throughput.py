@@ -6,10 +6,11 @@ the next round, so outside load on a shared machine falls on both alike), each
 for a fixed wall-clock budget of training time (``--seconds``; evaluation pauses
 its clock):
 
-* **ours**: the parts of ``torchrl_safe_marl/training/builders.py`` built from the
-  Hydra config (``conf/config.yaml`` composed with ``hydra.compose``; batched
-  ``ParticleEnv`` with ``env.num_envs`` worlds, ``MADDPGLoss`` with the centralized
-  critic, Gaussian exploration) and ``training/update.py``'s ``gradient_step``;
+* **ours**: the parts of the app's ``Experiment`` (``training/experiment.py``) built
+  from the Hydra config (``conf/config.yaml`` composed with ``hydra.compose``;
+  batched ``ParticleEnv`` with ``env.num_envs`` worlds, the ``MADDPG`` algorithm:
+  ``MADDPGLoss`` with the centralized critic, Gaussian exploration, its
+  ``process_batch`` and ``update``);
 * **reference**: TorchRL's own parts as in its multi-agent DDPG tutorial
   (``multiagent_competitive_ddpg``): mpe2 ``simple_spread_v4`` (one world, N=3,
   continuous actions, 25 steps) in ``PettingZooWrapper``, a ``MultiAgentMLP`` actor
@@ -18,9 +19,9 @@ its clock):
   observation and action, ``DDPGLoss``, ``SoftUpdate``, two Adam optimisers, a
   ``Collector`` and a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``.
 
-Both loops use the same skeleton (collect a batch → ``buffer.extend`` (ours: of
-the keys ``builders.replay_keys`` names, as ``train.py`` does) →
-``exploration.step`` → ``--updates-per-batch`` gradient steps on minibatches of
+Both loops use the same skeleton (collect a batch → ``buffer.extend`` (ours: what
+the algorithm's ``process_batch`` keeps, as ``train.py`` does) →
+the noise's annealing step → ``--updates-per-batch`` gradient steps on minibatches of
 ``--batch-size`` → ``collector.update_policy_weights_()``), the same schedule,
 networks (ReLU MLPs of ``algo.num_cells`` / ``critic.num_cells``), γ, τ, learning
 rates, gradient clipping, exploration σ schedule (all from ``conf/``) and random
@@ -82,10 +83,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from timing import Stopwatch, interleaved_rates, markdown_table  # noqa: E402
 from update_floor import bare_gradient_step  # noqa: E402
 
-from torchrl_safe_marl.training import builders  # noqa: E402
-from torchrl_safe_marl.training.config import validate  # noqa: E402
-from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
-from torchrl_safe_marl.training.update import gradient_step  # noqa: E402
+from torchrl_safe_marl.training.experiment import Experiment  # noqa: E402
 
 REFERENCE_GROUP = "agent"  # the group name of TorchRL's PettingZooWrapper over mpe2
 
@@ -95,15 +93,18 @@ class TrainingLoop:
     """The parts one budgeted run needs.
 
     ``stored`` picks what of a collected batch goes to the buffer, ``update`` is one
-    gradient step on a minibatch and ``evaluate`` the mean deterministic episode reward.
+    gradient step on a minibatch, ``after_collection(frames)`` and
+    ``after_updates(buffer)`` the exploration's bookkeeping, and ``evaluate`` the mean
+    deterministic episode reward.
     """
 
     name: str
     collector: Collector
     buffer: TensorDictReplayBuffer
-    exploration: TensorDictModuleBase
     stored: Callable[[TensorDictBase], TensorDictBase]
     update: Callable[[TensorDictBase], object]
+    after_collection: Callable[[int], None]
+    after_updates: Callable[[TensorDictReplayBuffer], None]
     evaluate: Callable[[], float]
 
 
@@ -196,6 +197,7 @@ def compose_config(args: argparse.Namespace) -> DictConfig:
         f"seed={args.seed}",
         "logger=none",
         "progress_bar=false",
+        "run_dir=unused",  # nothing is written: no logger, no checkpoint
         *args.override,
     ]
     with initialize(version_base="1.3", config_path="../conf"):
@@ -203,31 +205,18 @@ def compose_config(args: argparse.Namespace) -> DictConfig:
 
 
 def build_ours(cfg: DictConfig) -> TrainingLoop:
-    """Our training parts, built by ``training/builders.py`` as ``train.py`` does."""
-    validate(cfg)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    env = builders.build_env(cfg, seed=cfg.seed)
-    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
-    group = builders.agents_of(env).group
-    actor = builders.build_actor(cfg, env)
-    exploration = builders.build_exploration(cfg, env, actor)
-    policy = builders.build_policy(actor, exploration)
-    loss, target_updater = builders.build_loss(cfg, env, actor, builders.build_critic(cfg, env))
-    optimizers = builders.build_optimizers(cfg, loss)
-    stored_keys = builders.replay_keys(env)  # as train.py: only what the loss reads
-
-    def update(batch: TensorDictBase) -> dict[str, float]:
-        return gradient_step(loss, optimizers, target_updater, batch, cfg.algo.max_grad_norm)
-
+    """Our training parts: the app's :class:`Experiment`, as ``train.py`` builds it."""
+    experiment = Experiment(cfg)
+    algorithm = experiment.algorithm
     return TrainingLoop(
         name="ours",
-        collector=builders.build_collector(cfg, env, policy, frames_done=0),
-        buffer=builders.build_replay_buffer(cfg),
-        exploration=exploration,
-        stored=lambda batch: batch.select(*stored_keys),
-        update=update,
-        evaluate=lambda: evaluate(eval_env, actor, group, cfg.env.max_steps)["episode_reward"],
+        collector=experiment.collector,
+        buffer=experiment.buffer,
+        stored=algorithm.process_batch,
+        update=algorithm.update,
+        after_collection=algorithm.after_collection,
+        after_updates=algorithm.after_updates,
+        evaluate=lambda: experiment.evaluate()["episode_reward"],
     )
 
 
@@ -363,9 +352,10 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
         name="reference (TorchRL tutorial, mpe2)",
         collector=collector,
         buffer=buffer,
-        exploration=exploration,
         stored=lambda batch: batch,  # the tutorial stores the whole batch of its group
         update=update,
+        after_collection=exploration.step,
+        after_updates=lambda buffer: None,
         evaluate=lambda: reference_evaluate(eval_env, actor, cfg.eval.episodes, max_steps),
     )
 
@@ -414,7 +404,7 @@ class BudgetedRun:
                 batch = next(self.batches)
             frames = batch.numel()
             loop.buffer.extend(loop.stored(batch).reshape(-1))
-            loop.exploration.step(frames)
+            loop.after_collection(frames)
             if (
                 frames_before + frames >= self.init_random_frames
                 and len(loop.buffer) >= self.batch_size
@@ -423,8 +413,7 @@ class BudgetedRun:
                     for _ in range(self.updates_per_batch):
                         loop.update(loop.buffer.sample())
                 updates = self.updates_per_batch
-                if hasattr(loop.exploration, "adapt"):
-                    loop.exploration.adapt(loop.buffer.sample())
+                loop.after_updates(loop.buffer)
                 loop.collector.update_policy_weights_()
         result.rounds.append(
             Round(

@@ -110,6 +110,7 @@ class Experiment:
                 cfg, self.env, fit=training and not cfg.resume
             )
             if self.fit is not None:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
                 model.save(self.run_dir / "constraint_model.pt")
             safety = builders.build_safety(cfg, self.env, model)
         self.algorithm: Algorithm = algorithm_class(cfg, self.env, safety)
