@@ -3,13 +3,17 @@
 #   python -m torchrl_safe_marl.train critic=knn critic.k=2 env.n_agents=5
 #   python -m torchrl_safe_marl.train -m exploration=ou,gaussian,param_noise seed=0,1,2
 defaults:
+  # the type of every key: torchrl_safe_marl/schema.py, registered by importing it (as
+  # the package's entry points and training.config do); optional, so that a script that
+  # composes this directory without importing it gets plain, untyped values
+  - optional /schema@_here_: train
   - env: navigation          # conf/env/<scenario>.yaml
   - collector: sync          # sync | multi_sync (worker processes)
-  - critic: centralized      # centralized | independent | knn
+  - critic: centralized      # centralized | independent | knn | knn_k1 | knn_k2
   - exploration: gaussian    # gaussian | ou | param_noise | none
   - safety: "off"            # off (the safety layer is configured in conf/safety/)
   - logger: tensorboard      # tensorboard | csv | none
-  - algo: maddpg             # maddpg | iddpg | reinforce (after the groups reinforce overrides)
+  - algo: maddpg             # maddpg | iddpg | reinforce (after the groups iddpg and reinforce override)
   - _self_
 
 seed: 0                      # seeds torch, the envs and the replay buffer sampling

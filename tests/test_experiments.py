@@ -84,6 +84,6 @@ def test_tiny_multirun_runs_and_the_report_reads_it_back(tmp_path: Path) -> None
     ]
     subprocess.run(command, check=True, cwd=CONF.parent, capture_output=True)
     table = report.main([str(tmp_path)])
-    for setting in ("maddpg_centralized", "iddpg_independent", "reinforce_independent"):
-        assert f"+algo_critic={setting}" in table
+    for setting in ("maddpg", "iddpg", "reinforce"):
+        assert f"algo={setting}" in table
     assert (tmp_path / "report.md").is_file() and (tmp_path / "eval_episode_reward.png").is_file()

@@ -1,4 +1,7 @@
 # MADDPG (Lowe et al. 2017): decentralised actors, per-agent critics.
+defaults:
+  - optional /schema@_here_: algo_off_policy
+  - _self_
 name: maddpg
 gamma: 0.95                # discount
 tau: 0.01                  # target-network soft update rate (SoftUpdate)

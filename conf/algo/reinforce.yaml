@@ -6,6 +6,7 @@
 # env.max_steps) and takes one gradient step on them; there is no replay buffer
 # (buffer.* and train.* are unused) and no exploration noise (the policy samples).
 defaults:
+  - optional /schema@algo: algo_reinforce
   - override /critic: independent   # the baseline V(o_i): critic.num_cells, critic.share_params
   - override /exploration: none
   - _self_
@@ -24,5 +25,5 @@ algo:
   init_scale: 0.5            # initial σ of the truncated-normal policy (learned, state-independent)
 
 collector:
-  frames_per_batch: 2500     # 2 episodes of each of the 50 worlds per gradient step
+  frames_per_batch: 2500     # env.num_envs × env.max_steps × 2: two episodes of every world per gradient step
   init_random_frames: 0      # no random warm-up: the data must come from the policy

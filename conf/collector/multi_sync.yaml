@@ -3,6 +3,7 @@
 # of them, so a batch holds frames_per_batch frames, frames_per_batch / num_workers
 # from each worker, and the policy weights are sent to the workers after each update.
 defaults:
+  - optional /schema@_here_: collector_multi_sync
   - sync
   - _self_
 kind: multi_sync

@@ -5,5 +5,5 @@ hydra:
   sweeper:
     params:
       env: navigation,obstacles,formation,formation_obstacles_boundary
-      +algo_critic: maddpg_centralized,iddpg_independent
+      algo: maddpg,iddpg
       seed: 0,1,2

@@ -2,8 +2,7 @@
 # Seed 001, section 4: fixed-point control of 4 unicycle robots, shared-parameter DDPG.
 defaults:
   - override /env: unicycle
-  - override /algo: iddpg
-  - override /critic: independent
+  - override /algo: iddpg        # with its critic=independent
 algo:
   share_params: true
 hydra:

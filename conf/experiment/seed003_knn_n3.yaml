@@ -5,5 +5,5 @@ env:
 hydra:
   sweeper:
     params:
-      +algo_critic: maddpg_centralized,maddpg_knn_k1
+      critic: centralized,knn_k1
       seed: 0,1,2

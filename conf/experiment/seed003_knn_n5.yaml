@@ -5,5 +5,5 @@ env:
 hydra:
   sweeper:
     params:
-      +algo_critic: maddpg_centralized,maddpg_knn_k2
+      critic: centralized,knn_k2
       seed: 0,1,2

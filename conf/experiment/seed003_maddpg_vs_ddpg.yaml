@@ -5,5 +5,5 @@
 hydra:
   sweeper:
     params:
-      +algo_critic: maddpg_centralized,iddpg_independent,reinforce_independent
+      algo: maddpg,iddpg,reinforce
       seed: 0,1,2

@@ -1,6 +1,9 @@
 # Safe-MADDPG (seed 000): Dalal et al.'s safety layer after the exploration noise,
 #   a* = argmin ½‖a − ã‖²  s.t.  c_k(s) + g_k(o)ᵀa ≤ C_k − margin  (and the action box).
 # The executed action is a*; safety.critic_action says which one the critic learns Q of.
+defaults:
+  - optional /schema@_here_: safety_layer
+  - _self_
 enabled: true
 model: analytic          # analytic: the env's own sensitivity (constraint_jacobian, or on the UAV the
                          # thrust linearized at the proposal) | learned: g(o; w) fitted first
@@ -14,7 +17,7 @@ iterations: 1            # sequential linearization: re-linearize at a* and proj
 critic_action: proposed  # the action stored and learned by the critic: proposed (ã) | executed (a*, as the
                          # seeds; the policy then leans on the layer, see README "Does it make MADDPG safe?")
 correction_penalty: 0.3  # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)
-                         # (benchmarks/safety.py: 1.0 on navigation, where only agents constrain each other)
+                         # (benchmarks/safety.py sets its own, by scenario)
 pretrain:                # safety.model=learned only: Dalal step 1, episodes of the behaviour below, then
                          # a fit of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
   episodes: 8000         # episodes collected (Dalal et al.: 1000; the transitions near a

@@ -1,7 +1,0 @@
-# @package _global_
-# MADDPG with the K-nearest-neighbour critic, K = 2 (a pair of choices swept together).
-defaults:
-  - override /algo: maddpg
-  - override /critic: knn
-critic:
-  k: 2
