@@ -14,10 +14,11 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_safe_marl import schema
+from torchrl_safe_marl.algorithms import ALGORITHMS
 from torchrl_safe_marl.config_dir import CONFIG_PATH
 from torchrl_safe_marl.envs import SCENARIOS
 from torchrl_safe_marl.modules import CRITIC_KINDS, EXPLORATION_KINDS
-from torchrl_safe_marl.training.config import ALGOS, ConfigError, validate
+from torchrl_safe_marl.training.config import ConfigError, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,7 +54,7 @@ def test_the_schema_reads_the_registries_themselves() -> None:
     assert schema.registry("torchrl_safe_marl.envs:SCENARIOS") is SCENARIOS
     assert schema.registry("torchrl_safe_marl.modules:CRITIC_KINDS") is CRITIC_KINDS
     assert schema.registry("torchrl_safe_marl.modules:EXPLORATION_KINDS") is EXPLORATION_KINDS
-    assert schema.registry("torchrl_safe_marl.training.config:ALGOS") is ALGOS
+    assert schema.registry("torchrl_safe_marl.algorithms:ALGORITHMS") is ALGORITHMS
 
 
 @pytest.mark.parametrize(
@@ -118,7 +119,7 @@ def test_open_groups_take_the_parameters_of_their_kind() -> None:
             ["critic.kind=foo"],
             "critic.kind='foo' is unknown; known: ['centralized', 'independent', 'knn']",
         ),
-        (["algo.name=ppo"], "algo.name='ppo' is unknown; known: ['maddpg', 'iddpg', 'reinforce']"),
+        (["algo.name=ppo"], "algo.name='ppo' is unknown; known: ['iddpg', 'maddpg', 'reinforce']"),
         (["exploration.kind=boltzmann"], "exploration.kind='boltzmann' is unknown; known: "),
         (["env.scenario=spread"], "env.scenario='spread' is unknown; known: "),
         (

@@ -44,6 +44,8 @@ from typing import Any, ClassVar, get_type_hints
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+# ``algo.name``: the algorithm classes (their ``on_policy`` says which learn from their own batch)
+ALGORITHMS = "torchrl_safe_marl.algorithms:ALGORITHMS"
 # critic constructor arguments that the builder passes from the env and the run
 CRITIC_PROVIDED = ("n_agent_inputs", "n_agent_actions", "n_agents", "group", "device")
 
@@ -227,7 +229,7 @@ class LoggerConfig:
 class AlgoConfig:
     """What every ``conf/algo/*.yaml`` sets."""
 
-    name: str = known("torchrl_safe_marl.training.config:ALGOS")
+    name: str = known(ALGORITHMS)
     gamma: float = within(0, 1, low_open=True)
     lr_actor: float = positive()
     lr_critic: float = positive()

@@ -3,8 +3,8 @@
 A group's own values are typed and checked by its schema (:mod:`torchrl_safe_marl.schema`);
 :func:`validate` adds the checks of values that must agree across groups. The tuples
 below are the registries of the names the training code takes (the schema points to
-them); the others live with their code (``env.scenario``: ``envs.SCENARIOS``,
-``critic.kind``: ``modules.CRITIC_KINDS``, ...).
+them); the others live with their code (``algo.name``: ``algorithms.ALGORITHMS``,
+``env.scenario``: ``envs.SCENARIOS``, ``critic.kind``: ``modules.CRITIC_KINDS``, ...).
 """
 
 from __future__ import annotations
@@ -16,9 +16,6 @@ from omegaconf import DictConfig
 
 from torchrl_safe_marl import schema
 
-OFF_POLICY_ALGOS = ("maddpg", "iddpg")
-ON_POLICY_ALGOS = ("reinforce",)
-ALGOS = OFF_POLICY_ALGOS + ON_POLICY_ALGOS
 OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
 COLLECTORS = ("sync", "multi_sync")
@@ -54,7 +51,7 @@ def validate(cfg: DictConfig) -> None:
     """
     for problem in schema.problems(cfg):
         raise ConfigError(problem)
-    if cfg.algo.name in ON_POLICY_ALGOS:
+    if _on_policy(cfg):
         _validate_on_policy(cfg)
     elif cfg.algo.name == "iddpg" and cfg.critic.kind != "independent":
         raise ConfigError(
@@ -69,11 +66,16 @@ def validate(cfg: DictConfig) -> None:
     _validate_frames_per_batch(cfg)
 
 
+def _on_policy(cfg: DictConfig) -> bool:
+    """Whether ``algo.name``'s algorithm learns from the batch it collects (REINFORCE)."""
+    return schema.registry(schema.ALGORITHMS)[cfg.algo.name].on_policy
+
+
 def _validate_frames_per_batch(cfg: DictConfig) -> None:
     """A batch is whole steps of every world of every worker (on-policy: whole episodes)."""
     workers = cfg.collector.get("num_workers", 1)
     unit, what = cfg.env.num_envs, f"env.num_envs={cfg.env.num_envs}"
-    if cfg.algo.name in ON_POLICY_ALGOS:
+    if _on_policy(cfg):
         unit *= cfg.env.max_steps
         what += f" × env.max_steps={cfg.env.max_steps} (whole episodes)"
     if cfg.collector.kind == "multi_sync":
