@@ -15,8 +15,8 @@ class FusedSoftUpdate(SoftUpdate):
     The same update as :class:`~torchrl.objectives.SoftUpdate` (same arguments,
     initialisation and state dict), but each network's parameters are lerped with one
     :func:`torch._foreach_lerp_` call instead of through ``TensorDict.data``, which
-    rebuilds a tensordict of every network at every step: for the small networks of
-    particle tasks that took about a sixth of a gradient step at batch 256 (cProfile).
+    rebuilds a tensordict of every network at every step, a cost that is a sizeable
+    share of a gradient step for the small networks of particle tasks.
 
     Examples:
         >>> from torchrl_safe_marl.modules import make_actor, make_critic

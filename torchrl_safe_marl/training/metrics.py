@@ -1,6 +1,6 @@
 """Episode metrics from collected batches and evaluation rollouts.
 
-The env carries ``RewardSum`` totals (see :func:`~.builders.build_env`) and a
+The env carries ``EpisodeSum`` totals (see :func:`~.builders.build_env`) and a
 ``StepCounter``; at each step where an episode ends they hold that episode's sums.
 The reported measures follow seed 003: **episode reward** is the reward summed over
 agents and steps; **distance** is the scenario's per-step distance metric averaged

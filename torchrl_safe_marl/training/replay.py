@@ -1,7 +1,8 @@
 """The replay storage of a training run, sized before it is allocated.
 
-A stored frame holds the entries :func:`~torchrl_safe_marl.training.builders.replay_keys`
-names (at ``s`` and under ``"next"``) and the storage index that TorchRL's
+A stored frame holds the entries the algorithm's
+:meth:`~torchrl_safe_marl.algorithms.Algorithm.replay_keys` names (at ``s`` and under
+``"next"``) and the storage index that TorchRL's
 :class:`~torchrl.data.TensorDictReplayBuffer` writes beside each frame. Its size in
 bytes follows from the env's specs (:func:`frame_bytes`), so that a ``buffer.size``
 the machine cannot hold fails in one line naming it (:func:`check_storage_size`)
@@ -81,7 +82,7 @@ def frame_bytes(env: EnvBase, keys: Sequence[NestedKey]) -> int:
     Args:
         env (EnvBase): the env whose transitions are stored (its specs).
         keys (sequence of NestedKey): the stored entries, e.g.
-            :func:`~torchrl_safe_marl.training.builders.replay_keys`.
+            :meth:`~torchrl_safe_marl.algorithms.Algorithm.replay_keys`.
 
     Raises:
         KeyError: for a key that no spec of ``env`` describes.
