@@ -86,12 +86,12 @@ class Problems:
 
     ``partner`` is ``-1`` everywhere for per-agent problems; for coupled ones the first
     pair constraints of agent ``i`` couple it to the other agents, read as
-    ``c + g_ikᵀa_i − g_ikᵀa_j`` (the joint projection's default partner sensitivity).
+    ``c + g_ikᵀa_i − g_ikᵀa_j`` (the joint projection's default partner jacobian).
     """
 
     action: Tensor  # [E, N, A]
     constraint: Tensor  # [E, N, K]
-    grad: Tensor  # [E, N, K, A]
+    jacobian: Tensor  # [E, N, K, A]
     partner: Tensor  # [E, N, K] int64
     active: Tensor  # [E, N, K] bool, c + (linearized change at ã) > 0
 
@@ -100,13 +100,13 @@ class Problems:
         return (
             self.action.flatten(0, 1),
             self.constraint.flatten(0, 1),
-            self.grad.flatten(0, 1),
+            self.jacobian.flatten(0, 1),
         )
 
 
-def _linear(grad: Tensor, partner: Tensor, action: Tensor) -> Tensor:
+def _linear(jacobian: Tensor, partner: Tensor, action: Tensor) -> Tensor:
     """The linearized change of every constraint at the joint action, ``[E, N, K]``."""
-    matrix = joint_constraint_matrix(grad, partner, -grad)  # [E, NK, NA]
+    matrix = joint_constraint_matrix(jacobian, partner, -jacobian)  # [E, NK, NA]
     return (matrix @ action.flatten(1).unsqueeze(-1)).view(partner.shape)
 
 
@@ -129,7 +129,7 @@ def random_problems(
         return torch.rand(*size, generator=gen, dtype=torch.float64)
 
     scale = 0.05 + uniform(*shape, 1)
-    grad = torch.randn(*shape, N_ACTIONS, generator=gen, dtype=torch.float64) * scale
+    jacobian = torch.randn(*shape, N_ACTIONS, generator=gen, dtype=torch.float64) * scale
     partner = torch.full(shape, -1, dtype=torch.long)
     if coupled:
         agent = torch.arange(N_AGENTS).view(N_AGENTS, 1)
@@ -139,29 +139,35 @@ def random_problems(
     inside = (uniform(n_envs, N_AGENTS, N_ACTIONS) * 2 - 1) * 0.9
     active = uniform(*shape) < active_fraction
     sign = torch.where(
-        active & (_linear(grad, partner, action) < _linear(grad, partner, inside)), -1.0, 1.0
+        active & (_linear(jacobian, partner, action) < _linear(jacobian, partner, inside)),
+        -1.0,
+        1.0,
     )
-    grad = grad * sign.unsqueeze(-1)
-    at_action, at_inside = _linear(grad, partner, action), _linear(grad, partner, inside)
+    jacobian = jacobian * sign.unsqueeze(-1)
+    at_action, at_inside = _linear(jacobian, partner, action), _linear(jacobian, partner, inside)
     between = -at_action + uniform(*shape) * (at_action - at_inside)
     below = -torch.maximum(at_action, at_inside) - uniform(*shape) * scale.squeeze(-1)
     constraint = torch.where(active, between, below)
     return Problems(
-        action.to(dtype), constraint.to(dtype), grad.to(dtype), partner, at_action + constraint > 0
+        action.to(dtype),
+        constraint.to(dtype),
+        jacobian.to(dtype),
+        partner,
+        at_action + constraint > 0,
     )
 
 
 def projections(per_agent: Problems, joint: Problems) -> dict[str, Callable[[], ProjectionResult]]:
     """The projections measured, each a call on the whole batch of problems."""
-    action, constraint, grad = per_agent.flat()
+    action, constraint, jacobian = per_agent.flat()
     return {
-        "closed form (Dalal prop. 1)": lambda: closed_form_projection(action, constraint, grad),
-        "QP, hard": lambda: qp_projection(action, constraint, grad, soft=False),
+        "closed form (Dalal prop. 1)": lambda: closed_form_projection(action, constraint, jacobian),
+        "QP, hard": lambda: qp_projection(action, constraint, jacobian, soft=False),
         f"QP, soft (ρ={RHO:g})": lambda: qp_projection(
-            action, constraint, grad, soft=True, rho=RHO
+            action, constraint, jacobian, soft=True, rho=RHO
         ),
         f"joint QP, N={N_AGENTS}, soft": lambda: joint_projection(
-            joint.action, joint.constraint, joint.grad, joint.partner, soft=True, rho=RHO
+            joint.action, joint.constraint, joint.jacobian, joint.partner, soft=True, rho=RHO
         ),
     }
 

@@ -1,4 +1,4 @@
-"""Specifications of the constraint sensitivity models g(o; w_k)."""
+"""Specifications of the constraint models g(o; w_k) ≈ ∂c/∂a (the constraint jacobian)."""
 
 from __future__ import annotations
 
@@ -35,13 +35,13 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
-def test_learned_model_writes_one_gradient_per_agent_and_constraint():
+def test_learned_model_writes_one_jacobian_row_per_agent_and_constraint():
     model = LearnedConstraintModel(7, 2, 4)
     td = TensorDict({("agents", "observation"): torch.randn(5, 3, 7)}, [5])
     out = model(td)
-    assert out["agents", "constraint_grad"].shape == (5, 3, 4, 2)
+    assert out["agents", "constraint_jacobian"].shape == (5, 3, 4, 2)
     assert model.in_keys == [("agents", "observation")]
-    assert model.out_keys == [("agents", "constraint_grad")]
+    assert model.out_keys == [("agents", "constraint_jacobian")]
 
 
 def test_learned_model_has_one_hidden_layer_of_ten_units_per_constraint_by_default():
@@ -53,8 +53,8 @@ def test_learned_model_has_one_hidden_layer_of_ten_units_per_constraint_by_defau
 
 def test_learned_model_constraints_have_separate_networks():
     model = LearnedConstraintModel(3, 2, 3)
-    grad = model.jacobian(torch.randn(8, 3))
-    grad[:, 1].sum().backward()
+    jacobian = model.jacobian(torch.randn(8, 3))
+    jacobian[:, 1].sum().backward()
     assert model.weight_out.grad[1].abs().sum() > 0
     assert model.weight_out.grad[0].abs().sum() == 0
     assert model.weight_in.grad[2].abs().sum() == 0
@@ -64,8 +64,8 @@ def test_loss_is_dalals_squared_linearization_error():
     model = LearnedConstraintModel(3, 2, 2)
     obs, action = torch.randn(6, 3), torch.randn(6, 2)
     constraint, next_constraint = torch.randn(6, 2), torch.randn(6, 2)
-    grad = model.jacobian(obs)
-    expected = (next_constraint - (constraint + (grad * action[:, None]).sum(-1))).square()
+    jacobian = model.jacobian(obs)
+    expected = (next_constraint - (constraint + (jacobian * action[:, None]).sum(-1))).square()
     torch.testing.assert_close(
         model.loss(obs, action, constraint, next_constraint, reduction="none"), expected
     )
@@ -76,15 +76,15 @@ def test_loss_is_dalals_squared_linearization_error():
         model.loss(obs, action, constraint, next_constraint, reduction="max")
 
 
-def test_learned_model_fits_a_linear_sensitivity():
+def test_learned_model_fits_a_linear_jacobian():
     torch.manual_seed(0)
     true_map = torch.randn(2, 4, 2) * 0.5  # g_k(o) = W_k o
 
     def sample(n):
         obs, action = torch.randn(n, 4), torch.rand(n, 2) * 2 - 1
         constraint = torch.randn(n, 2)
-        grad = torch.einsum("kod,no->nkd", true_map, obs)
-        return obs, action, constraint, constraint + (grad * action[:, None]).sum(-1)
+        jacobian = torch.einsum("kod,no->nkd", true_map, obs)
+        return obs, action, constraint, constraint + (jacobian * action[:, None]).sum(-1)
 
     model = LearnedConstraintModel(4, 2, 2, hidden=32, activation="tanh")
     optim = torch.optim.Adam(model.parameters(), lr=1e-2)
@@ -119,7 +119,7 @@ def test_learned_model_saves_and_loads_weights_config_and_keys(tmp_path):
     obs = torch.randn(4, 5)
     torch.testing.assert_close(loaded.jacobian(obs), model.jacobian(obs))
     regrouped = LearnedConstraintModel.load(path, group="agents")
-    assert regrouped.out_keys == [("agents", "constraint_grad")]
+    assert regrouped.out_keys == [("agents", "constraint_jacobian")]
 
 
 def test_learned_model_rejects_a_bad_configuration_or_observation():
@@ -131,11 +131,12 @@ def test_learned_model_rejects_a_bad_configuration_or_observation():
         LearnedConstraintModel(3, 2, 1).jacobian(torch.zeros(4, 5))
 
 
-def test_analytic_model_passes_on_the_env_jacobian():
+def test_analytic_model_leaves_the_env_jacobian_where_the_layer_reads_it():
     jac = torch.randn(2, 3, 4, 2)
     td = TensorDict({("agents", "constraint_jacobian"): jac}, [2])
     out = AnalyticConstraintModel()(td)
-    assert out["agents", "constraint_grad"] is jac
+    assert out["agents", "constraint_jacobian"] is jac
+    assert AnalyticConstraintModel(out_key=("agents", "g"))(td)["agents", "g"] is jac
 
 
 def test_analytic_model_explains_a_missing_jacobian():
@@ -146,7 +147,7 @@ def test_analytic_model_explains_a_missing_jacobian():
 def test_both_models_write_the_same_key_for_a_group():
     learned = LearnedConstraintModel(3, 2, 1, group="agent")
     analytic = AnalyticConstraintModel(group="agent")
-    assert learned.out_keys == analytic.out_keys == [("agent", "constraint_grad")]
+    assert learned.out_keys == analytic.out_keys == [("agent", "constraint_jacobian")]
     assert analytic.in_keys == [("agent", "constraint_jacobian")]
 
 
@@ -251,7 +252,7 @@ def test_fitted_model_in_a_safety_transform_reduces_collisions(navigation_data):
 @pytest.mark.parametrize("scenario", ["navigation", "obstacles"])
 def test_app_fits_the_pair_model_with_the_partners_action(scenario):
     """``safety=learned`` fits c′ ≈ c + gᵀ(a − a_partner): g is then the own-action
-    sensitivity, what the analytic model gives the per-agent layer."""
+    jacobian, what the analytic model gives the per-agent layer."""
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(
             "config",
@@ -296,14 +297,14 @@ def test_action_input_model_reads_the_action_and_writes_a_linearization():
     assert ("agents", "action") in model.in_keys
     assert ("agents", "constraint_partner") in model.in_keys
     out = model(_uav_like_td())
-    assert out["agents", "constraint_grad"].shape == (4, 3, 2, 2)
+    assert out["agents", "constraint_jacobian"].shape == (4, 3, 2, 2)
     assert out["agents", "constraint_prediction"].shape == (4, 3, 2)
-    assert out["agents", "constraint_partner_grad"].shape == (4, 3, 2, 2)
-    # the constraint without a partner has no partner sensitivity
-    assert (out["agents", "constraint_partner_grad"][..., -1, :] == 0).all()
+    assert out["agents", "constraint_partner_jacobian"].shape == (4, 3, 2, 2)
+    # the constraint without a partner has no partner jacobian
+    assert (out["agents", "constraint_partner_jacobian"][..., -1, :] == 0).all()
     own_only = LearnedConstraintModel(7, 2, 2, action_input=True)
     assert ("agents", "constraint_partner") not in own_only.in_keys
-    assert ("agents", "constraint_partner_grad") not in own_only(_uav_like_td()).keys(True)
+    assert ("agents", "constraint_partner_jacobian") not in own_only(_uav_like_td()).keys(True)
 
 
 def _predicted_change(model, observation, action):
@@ -317,7 +318,7 @@ def test_action_input_model_gradient_is_the_exact_action_derivative_of_its_predi
         model = model.double()
         obs = torch.randn(6, 5, dtype=torch.double)
         action = torch.rand(6, 2, dtype=torch.double) * 2 - 1
-        _, grad = model.linearize(obs, action)
+        _, jacobian = model.linearize(obs, action)
         expected = torch.stack(
             [
                 torch.autograd.functional.jacobian(
@@ -326,7 +327,7 @@ def test_action_input_model_gradient_is_the_exact_action_derivative_of_its_predi
                 for i in range(6)
             ]
         )  # [6, K, A]
-        torch.testing.assert_close(grad, expected)
+        torch.testing.assert_close(jacobian, expected)
 
 
 def test_action_input_model_predicts_with_the_partner_held_at_its_action():
@@ -348,8 +349,8 @@ def test_observation_only_prediction_is_unchanged_by_the_pair_form():
     model = LearnedConstraintModel(3, 2, 2)
     obs, action = torch.randn(6, 3), torch.rand(6, 2)
     partner_action, constraint = torch.rand(6, 2, 2), torch.randn(6, 2)
-    grad = model.jacobian(obs)
-    expected = constraint + (grad * (action.unsqueeze(-2) - partner_action)).sum(-1)
+    jacobian = model.jacobian(obs)
+    expected = constraint + (jacobian * (action.unsqueeze(-2) - partner_action)).sum(-1)
     torch.testing.assert_close(model.predict(obs, constraint, action, partner_action), expected)
 
 
@@ -420,7 +421,7 @@ def test_a_model_saved_before_action_input_existed_still_loads(tmp_path):
             "config": old_config,
             "keys": {
                 "observation_key": ("agent", "observation"),
-                "out_key": ("agent", "constraint_grad"),
+                "out_key": ("agent", "constraint_jacobian"),
             },
             "state_dict": model.state_dict(),
         },
@@ -429,6 +430,7 @@ def test_a_model_saved_before_action_input_existed_still_loads(tmp_path):
     loaded = LearnedConstraintModel.load(path)
     assert not loaded.config.action_input
     assert loaded.in_keys == [("agent", "observation")]
+    assert loaded.out_keys == [("agent", "constraint_jacobian")]  # the key's former name
     obs = torch.randn(4, 5)
     torch.testing.assert_close(loaded.jacobian(obs), model.jacobian(obs))
 
@@ -529,18 +531,18 @@ def test_partner_observation_model_reads_each_constraints_partners_observation()
     assert model.weight_in.shape == (2, 7 + 7, 10)  # [K, O + O, H]
     assert ("agents", "constraint_partner") in model.in_keys
     td = _uav_like_td()
-    grad = model(td.clone())["agents", "constraint_grad"]
+    jacobian = model(td.clone())["agents", "constraint_jacobian"]
     obs, partner = td["agents", "observation"], td["agents", "constraint_partner"]
     # changing an agent's observation changes the constraints that have it as partner
     changed = td.clone()
     changed["agents", "observation"][:, 1] += 1.0
-    grad_changed = model(changed)["agents", "constraint_grad"]
-    partnered = (partner == 1).unsqueeze(-1).expand_as(grad)
+    jacobian_changed = model(changed)["agents", "constraint_jacobian"]
+    partnered = (partner == 1).unsqueeze(-1).expand_as(jacobian)
     own = torch.zeros_like(partnered)
     own[:, 1] = True
     unaffected = ~(partnered | own)
-    assert not torch.allclose(grad_changed[partnered], grad[partnered])
-    torch.testing.assert_close(grad_changed[unaffected], grad[unaffected])
+    assert not torch.allclose(jacobian_changed[partnered], jacobian[partnered])
+    torch.testing.assert_close(jacobian_changed[unaffected], jacobian[unaffected])
     assert obs.shape[-1] == 7
     with pytest.raises(ValueError, match="partner"):
         model.jacobian(obs)

@@ -30,7 +30,7 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _change(problems: safety_cost.Problems, action: torch.Tensor) -> torch.Tensor:
-    return safety_cost._linear(problems.grad, problems.partner, action)
+    return safety_cost._linear(problems.jacobian, problems.partner, action)
 
 
 @pytest.mark.parametrize("coupled", [False, True])
@@ -55,11 +55,11 @@ def test_projection_rates_are_positive_and_the_qp_results_satisfy_the_constraint
 
     per_agent, joint = safety_cost.problem_sets(60)["dense"]
     calls = safety_cost.projections(per_agent, joint)
-    action, constraint, grad = per_agent.flat()
+    action, constraint, jacobian = per_agent.flat()
     for method in ("QP, hard", f"QP, soft (ρ={safety_cost.RHO:g})"):
         out = calls[method]().action
         assert out.abs().max() <= 1 + 1e-6
-        assert (constraint + (grad * out.unsqueeze(-2)).sum(-1)).max() < 1e-3, method
+        assert (constraint + (jacobian * out.unsqueeze(-2)).sum(-1)).max() < 1e-3, method
     joint_out = calls[f"joint QP, N={safety_cost.N_AGENTS}, soft"]().action
     assert (joint.constraint + _change(joint, joint_out)).max() < 1e-2
     closed = calls["closed form (Dalal prop. 1)"]().action

@@ -117,7 +117,7 @@ def test_closed_form_and_qp_layers_agree_with_one_interior_constraint():
         {
             ("agents", "action"): torch.tensor([[[0.5, 0.2]]]),
             ("agents", "constraint"): torch.tensor([[[0.05]]]),
-            ("agents", "constraint_grad"): torch.tensor([[[[0.2, 0.1]]]]),
+            ("agents", "constraint_jacobian"): torch.tensor([[[[0.2, 0.1]]]]),
         },
         [1],
     )
@@ -134,7 +134,7 @@ def test_layer_thresholds_and_margin_tighten_the_constraints():
         {
             ("agents", "action"): torch.tensor([[[1.0, 0.0]]]),
             ("agents", "constraint"): torch.tensor([[[0.0]]]),
-            ("agents", "constraint_grad"): torch.tensor([[[[1.0, 0.0]]]]),
+            ("agents", "constraint_jacobian"): torch.tensor([[[[1.0, 0.0]]]]),
         },
         [1],
     )
@@ -156,7 +156,7 @@ def test_joint_layer_reads_the_partner_key():
         {
             ("agents", "action"): torch.tensor([[[1.0, 0.0], [-1.0, 0.0]]]),
             ("agents", "constraint"): torch.zeros(1, 2, 1),
-            ("agents", "constraint_grad"): torch.tensor([[[[0.2, 0.0]], [[-0.2, 0.0]]]]),
+            ("agents", "constraint_jacobian"): torch.tensor([[[[0.2, 0.0]], [[-0.2, 0.0]]]]),
             ("agents", "constraint_partner"): torch.tensor([[[1], [0]]]),
         },
         [1],
@@ -176,9 +176,9 @@ def test_layer_with_a_learned_model_reads_the_observation():
     layer = SafetyLayer(model)
     assert ("agents", "observation") in layer.in_keys
     out = layer(td)
-    assert out["agents", "constraint_grad"].shape == (16, 3, 2, 2)
-    grad = out["agents", "constraint_grad"]
-    value = td["agents", "constraint"] + (grad * out["agents", "action"].unsqueeze(-2)).sum(-1)
+    assert out["agents", "constraint_jacobian"].shape == (16, 3, 2, 2)
+    jacobian = out["agents", "constraint_jacobian"]
+    value = td["agents", "constraint"] + (jacobian * out["agents", "action"].unsqueeze(-2)).sum(-1)
     assert (value[out["agents", "safety", "violation"].squeeze(-1) == 0] <= 1e-4).all()
 
 
@@ -186,7 +186,7 @@ def test_layer_uses_the_group_name_for_its_keys():
     layer = SafetyLayer(AnalyticConstraintModel(group="agent"), group="agent")
     assert layer.action_key == ("agent", "action")
     assert layer.constraint_key == ("agent", "constraint")
-    assert layer.grad_key == ("agent", "constraint_grad")
+    assert layer.jacobian_key == ("agent", "constraint_jacobian")
     assert ("agent", "constraint_jacobian") in layer.in_keys
 
 

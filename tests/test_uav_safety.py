@@ -54,7 +54,7 @@ def test_uav_force_jacobian_matches_finite_differences() -> None:
             step[agent, dim] = eps
             central = (_constraints_after(sim, step) - _constraints_after(sim, -step)) / (2 * eps)
             np.testing.assert_allclose(jacobian[agent, :, dim], central[agent], atol=1e-6)
-            # the pair row of the other UAV moves with the negated sensitivity
+            # the pair row of the other UAV moves with the negated jacobian
             np.testing.assert_allclose(
                 -jacobian[1 - agent, 0, dim], central[1 - agent, 0], atol=1e-6
             )
@@ -78,8 +78,8 @@ def test_uav_model_linearizes_at_the_proposed_action() -> None:
     sim = _moving_pair()
     action = np.array([[0.1, 0.05], [-0.2, 0.9]])  # ā, pitch and yaw of both UAVs
     out = _linearized(sim, action)
-    grad = out["agents", "constraint_grad"][0].numpy()  # [N, K, A]
-    partner_grad = out["agents", "constraint_partner_grad"][0].numpy()
+    jacobian = out["agents", "constraint_jacobian"][0].numpy()  # [N, K, A]
+    partner_jacobian = out["agents", "constraint_partner_jacobian"][0].numpy()
     prediction = out["agents", "constraint_prediction"][0].numpy()  # [N, K]
     eps = 1e-6
     for agent in range(2):
@@ -89,9 +89,9 @@ def test_uav_model_linearizes_at_the_proposed_action() -> None:
             plus = _linearized(sim, action + step)["agents", "constraint_prediction"][0].numpy()
             minus = _linearized(sim, action - step)["agents", "constraint_prediction"][0].numpy()
             central = (plus - minus) / (2 * eps)
-            np.testing.assert_allclose(grad[agent, :, dim], central[agent], atol=1e-6)
+            np.testing.assert_allclose(jacobian[agent, :, dim], central[agent], atol=1e-6)
             np.testing.assert_allclose(
-                partner_grad[1 - agent, 0, dim], central[1 - agent, 0], atol=1e-6
+                partner_jacobian[1 - agent, 0, dim], central[1 - agent, 0], atol=1e-6
             )
     # the prediction at ā against the step the world takes: the floor rows are linear in
     # the force; the pair rows leave out the curvature of the path's closest point and
@@ -167,11 +167,11 @@ def test_relinearized_action_satisfies_kkt_of_its_last_linearization(solver: str
     # the last iterate solves the projection of ã linearized at the previous iterate
     point = before_last["agents", "action"]
     linearized = model(td.clone().set(("agents", "action"), point))
-    grad = linearized["agents", "constraint_grad"]  # [B, N, K, A]
+    jacobian = linearized["agents", "constraint_jacobian"]  # [B, N, K, A]
     a_star, lam = last["agents", "action"], last["agents", "safety", "lambda"]
     excess = (
         linearized["agents", "constraint_prediction"]
-        + (grad * (a_star - point).unsqueeze(-2)).sum(-1)
+        + (jacobian * (a_star - point).unsqueeze(-2)).sum(-1)
         + 0.05
     )
     if solver == "joint":  # the partners' moves enter the pair rows
@@ -179,10 +179,12 @@ def test_relinearized_action_satisfies_kkt_of_its_last_linearization(solver: str
         index = partner.clamp_min(0).unsqueeze(-1).expand(*partner.shape, 2)
         moved = (a_star - point).unsqueeze(-3).expand(*partner.shape[:-1], 4, 2)
         partner_move = torch.gather(moved, -2, index)
-        excess = excess + (linearized["agents", "constraint_partner_grad"] * partner_move).sum(-1)
+        excess = excess + (linearized["agents", "constraint_partner_jacobian"] * partner_move).sum(
+            -1
+        )
         # stationarity: each agent's multipliers and those of the rows it is partner of
-        pull = (lam.unsqueeze(-1) * grad).sum(-2)
-        pushed = (lam.unsqueeze(-1) * linearized["agents", "constraint_partner_grad"]).flatten(
+        pull = (lam.unsqueeze(-1) * jacobian).sum(-2)
+        pushed = (lam.unsqueeze(-1) * linearized["agents", "constraint_partner_jacobian"]).flatten(
             -3, -2
         )
         flat_partner = partner.flatten(-2)
@@ -195,7 +197,7 @@ def test_relinearized_action_satisfies_kkt_of_its_last_linearization(solver: str
             accumulate=True,
         )
     else:
-        pull = (lam.unsqueeze(-1) * grad).sum(-2)
+        pull = (lam.unsqueeze(-1) * jacobian).sum(-2)
     # KKT of the soft projection (slack penalty ρ: multipliers in [0, ρ])
     assert lam.min() >= 0 and lam.max() <= rho + 1e-4  # dual feasibility
     assert excess[lam < rho - 1e-3].max() <= 1e-5  # primal feasibility where no slack

@@ -8,7 +8,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import TensorSpec
+from torchrl.data import Bounded, TensorSpec
 from torchrl.modules import TanhModule
 
 from torchrl_safe_marl.modules.agent_mlp import AgentMLP
@@ -16,7 +16,9 @@ from torchrl_safe_marl.modules.agent_mlp import AgentMLP
 __all__ = ["make_actor", "action_bounds_from_spec"]
 
 
-def action_bounds_from_spec(spec: TensorSpec) -> tuple[torch.Tensor, torch.Tensor]:
+def action_bounds_from_spec(
+    spec: TensorSpec, *, shared: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Returns the per-agent action bounds ``(low, high)`` of a bounded action spec.
 
     The spec of a batched multi-agent env has shape ``[*B, N, A]``; the bounds
@@ -26,18 +28,30 @@ def action_bounds_from_spec(spec: TensorSpec) -> tuple[torch.Tensor, torch.Tenso
 
     Args:
         spec (TensorSpec): a bounded spec, e.g. ``env.full_action_spec["agents", "action"]``.
+        shared (bool): also drop the agent dim when every agent has the same bounds,
+            ``[A]`` (the shape of :class:`~torchrl_safe_marl.safety.SafetyLayer`'s
+            buffers). Defaults to ``False``.
+
+    Raises:
+        ValueError: the spec is not :class:`~torchrl.data.Bounded`.
 
     Examples:
         >>> from torchrl.data import Bounded
         >>> low, high = action_bounds_from_spec(Bounded(0.0, 1.0, shape=(8, 3, 5)))
         >>> low.shape, high.shape
         (torch.Size([3, 5]), torch.Size([3, 5]))
+        >>> action_bounds_from_spec(Bounded(0.0, 1.0, shape=(8, 3, 5)), shared=True)[0].shape
+        torch.Size([5])
     """
+    if not isinstance(spec, Bounded):
+        raise ValueError(f"action_spec must be a Bounded spec, got {type(spec).__name__}")
     low = spec.space.low
     high = spec.space.high
     if low.ndim > 2:
         low = low.reshape(-1, *low.shape[-2:])[0]
         high = high.reshape(-1, *high.shape[-2:])[0]
+    if shared and low.ndim == 2 and bool((low == low[:1]).all()) and bool((high == high[:1]).all()):
+        low, high = low[0], high[0]
     return low.clone(), high.clone()
 
 

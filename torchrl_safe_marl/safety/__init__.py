@@ -13,8 +13,8 @@ from torchrl_safe_marl.safety.projection import (
     joint_constraint_matrix,
     joint_projection,
     qp_projection,
-    solve_box_qp,
 )
+from torchrl_safe_marl.safety.qp import solve_box_qp
 
 __all__ = [
     "SOLVERS",

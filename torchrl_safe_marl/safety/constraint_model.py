@@ -1,4 +1,4 @@
-"""Models of the constraints' sensitivity to the action, ``g_k = ∂c_k(s')/∂a``.
+"""Models of the constraints' jacobian in the action, ``g_k = ∂c_k(s')/∂a``.
 
 Dalal et al. (2018, arXiv 1801.08757) linearize each constraint around the current
 state (eq. 2):
@@ -10,10 +10,10 @@ random-action transitions by minimising ``‖c′_k − (c_k + g(o; w_k)ᵀa)‖
 :class:`LearnedConstraintModel` is that model, with two extensions: ``g(o, a; w_k)``
 for actions that act nonlinearly, linearized at the action it reads, and networks
 that also read the observation of each constraint's partner.
-:class:`AnalyticConstraintModel` passes on a sensitivity the environment computes
-itself (our particle world writes ``(group, "constraint_jacobian")``). Both are TensorDict modules that write
-``(group, "constraint_grad")`` ``[*, N, K, A]``, which is what
-:class:`~torchrl_safe_marl.safety.layer.SafetyLayer` reads.
+:class:`AnalyticConstraintModel` uses the jacobian the environment computes itself
+(our particle world writes ``(group, "constraint_jacobian")``). Both are TensorDict
+modules that leave ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` in the
+tensordict, which is what :class:`~torchrl_safe_marl.safety.layer.SafetyLayer` reads.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
 
     By default ``x_k = o`` and the model is Dalal et al.'s: it writes ``g(o; w_k)`` and
     the layer projects onto ``c_k + g_kᵀa ≤ C_k``. Two extensions, for constraints
-    whose sensitivity the observation shows only indirectly:
+    whose jacobian the observation shows only indirectly:
 
     * ``partner_observation``: constraint ``k``'s network also reads the observation
       ``o_j`` of the agent ``j`` it couples to (``(group, "constraint_partner")``,
@@ -118,7 +118,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
       with ``j`` the constraint's partner held at its own ``ā_j``, as
       :class:`AnalyticConstraintModel` does. ``∇f_k`` goes under ``out_key``, ``ĉ``
       under ``(group, "constraint_prediction")`` and, with ``coupled``, the partner's
-      sensitivity ``−∇f_k(o, ā_j)`` under ``(group, "constraint_partner_grad")``. The
+      jacobian ``−∇f_k(o, ā_j)`` under ``(group, "constraint_partner_jacobian")``. The
       gradient is exact (the networks' chain rule): ``∇f = g + (∂g/∂a)ᵀa``.
 
     Args:
@@ -137,7 +137,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         group: the agents' group in the tensordict (``"agents"``; TorchRL's
             ``PettingZooWrapper`` names MPE's group ``"agent"``).
         observation_key: key read, ``(group, "observation")`` by default.
-        out_key: key written, ``(group, "constraint_grad")`` by default.
+        out_key: key written, ``(group, "constraint_jacobian")`` by default.
         action_key, constraint_key, partner_key: keys read by the extensions,
             ``(group, "action")``, ``(group, "constraint")`` and
             ``(group, "constraint_partner")`` by default.
@@ -146,7 +146,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         >>> from tensordict import TensorDict
         >>> model = LearnedConstraintModel(6, 2, 3)
         >>> td = TensorDict({("agents", "observation"): torch.randn(4, 5, 6)}, [4])
-        >>> model(td)["agents", "constraint_grad"].shape
+        >>> model(td)["agents", "constraint_jacobian"].shape
         torch.Size([4, 5, 3, 2])
         >>> model = LearnedConstraintModel(6, 2, 3, action_input=True)
         >>> td["agents", "action"] = torch.rand(4, 5, 2) * 2 - 1
@@ -186,12 +186,12 @@ class LearnedConstraintModel(TensorDictModuleBase):
         )
         self.group = group
         self.observation_key = _group_key(group, observation_key, "observation")
-        self.out_key = _group_key(group, out_key, "constraint_grad")
+        self.out_key = _group_key(group, out_key, "constraint_jacobian")
         self.action_key = _group_key(group, action_key, "action")
         self.constraint_key = _group_key(group, constraint_key, "constraint")
         self.partner_key = _group_key(group, partner_key, "constraint_partner")
         self.prediction_key = (group, "constraint_prediction")
-        self.partner_grad_key = (group, "constraint_partner_grad")
+        self.partner_jacobian_key = (group, "constraint_partner_jacobian")
         self.in_keys = [self.observation_key]
         self.out_keys = [self.out_key]
         if action_input:
@@ -200,7 +200,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         if self._reads_partners:
             self.in_keys += [self.partner_key]
         if action_input and coupled:
-            self.out_keys += [self.partner_grad_key]
+            self.out_keys += [self.partner_jacobian_key]
         k, i, h, a = num_constraints, self.config.input_dim, hidden, action_dim
         self.weight_in = nn.Parameter(torch.empty(k, i, h))  # [K, I, H]
         self.bias_in = nn.Parameter(torch.empty(k, h))
@@ -268,16 +268,16 @@ class LearnedConstraintModel(TensorDictModuleBase):
         x = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]  # [K, P, I]
         pre = torch.baddbmm(self.bias_in.unsqueeze(1), x, self.weight_in)  # [K, P, H]
         hidden = _ACTIVATIONS[cfg.activation](pre)
-        grad = torch.baddbmm(self.bias_out.unsqueeze(1), hidden, self.weight_out)  # [K, P, A]
+        g = torch.baddbmm(self.bias_out.unsqueeze(1), hidden, self.weight_out)  # [K, P, A]
         if not with_grad:
-            return grad, None
+            return g, None
         if not cfg.action_input:
-            return grad, grad  # f = gᵀa is linear in a
+            return g, g  # f = gᵀa is linear in a
         # ∂f/∂a_m = g_m + Σ_h W1[a_m, h] σ′(pre_h) Σ_j W2[h, j] a_j (the action rows last)
         along = torch.bmm(action, self.weight_out.transpose(1, 2))  # W2 a, [K, P, H]
         weight_action = self.weight_in[:, -cfg.action_dim :, :]  # [K, A, H]
         chain = _DERIVATIVES[cfg.activation](pre) * along  # [K, P, H]
-        return grad, grad + torch.bmm(chain, weight_action.transpose(1, 2))
+        return g, g + torch.bmm(chain, weight_action.transpose(1, 2))
 
     def _flatten(
         self, observation: Tensor, action: Tensor | None, partner_observation: Tensor | None
@@ -322,8 +322,8 @@ class LearnedConstraintModel(TensorDictModuleBase):
         cfg = self.config
         lead = observation.shape[:-1]
         obs, action, partner = self._flatten(observation, action, partner_observation)
-        grad, _ = self._networks(obs, action if cfg.action_input else None, partner, False)
-        return grad.transpose(0, 1).reshape(*lead, cfg.num_constraints, cfg.action_dim)
+        g, _ = self._networks(obs, action if cfg.action_input else None, partner, False)
+        return g.transpose(0, 1).reshape(*lead, cfg.num_constraints, cfg.action_dim)
 
     def linearize(
         self, observation: Tensor, action: Tensor, partner_observation: Tensor | None = None
@@ -344,9 +344,9 @@ class LearnedConstraintModel(TensorDictModuleBase):
         cfg = self.config
         lead = observation.shape[:-1]
         obs, flat, partner = self._flatten(observation, action, partner_observation)
-        grad, tangent = self._networks(obs, flat if cfg.action_input else None, partner, True)
+        g, tangent = self._networks(obs, flat if cfg.action_input else None, partner, True)
         along = flat.transpose(0, 1) if flat.dim() == 3 else flat.unsqueeze(0)  # [K | 1, P, A]
-        change = (grad * along).sum(-1)  # [K, P]
+        change = (g * along).sum(-1)  # [K, P]
         shape = (*lead, cfg.num_constraints)
         return (
             change.transpose(0, 1).reshape(shape),
@@ -366,7 +366,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         With ``partner_action`` (the action of the agent each constraint couples to,
         zero where there is none) the pair model ``c_k + f_k(o, a) − f_k(o, a_partner)``
         is used instead, ``c_k + g(o; w_k)ᵀ(a − a_partner)`` without ``action_input``:
-        a pair distance's sensitivity to the partner's action is the negated one, the
+        a pair distance's jacobian in the partner's action is the negated one, the
         convention of :func:`~torchrl_safe_marl.safety.projection.joint_projection`.
 
         Args:
@@ -383,8 +383,8 @@ class LearnedConstraintModel(TensorDictModuleBase):
             relative = action.unsqueeze(-2)
             if partner_action is not None:
                 relative = relative - partner_action
-            grad = self.jacobian(observation, partner_observation=partner_observation)
-            return constraint + (grad * relative).sum(-1)
+            g = self.jacobian(observation, partner_observation=partner_observation)
+            return constraint + (g * relative).sum(-1)
         change, _ = self.linearize(observation, action, partner_observation)
         if partner_action is not None:
             change = change - self.linearize(observation, partner_action, partner_observation)[0]
@@ -438,20 +438,20 @@ class LearnedConstraintModel(TensorDictModuleBase):
         if cfg.partner_observation:
             partner_observation = gather_agents(observation, index) * has_partner  # [*, N, K, O]
         if not cfg.action_input:
-            grad = self.jacobian(observation, partner_observation=partner_observation)
-            tensordict.set(self.out_key, grad)
+            jacobian = self.jacobian(observation, partner_observation=partner_observation)
+            tensordict.set(self.out_key, jacobian)
             return tensordict
         action = tensordict.get(self.action_key)  # ā, [*, N, A]
-        change, grad = self.linearize(observation, action, partner_observation)
+        change, jacobian = self.linearize(observation, action, partner_observation)
         prediction = tensordict.get(self.constraint_key) + change  # [*, N, K]
-        tensordict.set(self.out_key, grad)  # [*, N, K, A]
+        tensordict.set(self.out_key, jacobian)  # [*, N, K, A]
         if cfg.coupled:
             partner_action = gather_agents(action, index) * has_partner  # [*, N, K, A]
-            partner_change, partner_grad = self.linearize(
+            partner_change, partner_jacobian = self.linearize(
                 observation, partner_action, partner_observation
             )
             prediction = prediction - partner_change  # f(o, 0) = 0 where there is none
-            tensordict.set(self.partner_grad_key, -partner_grad * has_partner)
+            tensordict.set(self.partner_jacobian_key, -partner_jacobian * has_partner)
         tensordict.set(self.prediction_key, prediction)
         return tensordict
 
@@ -473,7 +473,9 @@ class LearnedConstraintModel(TensorDictModuleBase):
     def load(cls, path: str | Path, **key_overrides: NestedKey) -> LearnedConstraintModel:
         """Rebuild a model saved with :meth:`save`.
 
-        Files saved before the extensions existed load as observation-only models.
+        Files saved before the extensions existed load as observation-only models, and
+        files saved when the model wrote ``(group, "constraint_grad")`` write
+        ``(group, "constraint_jacobian")`` instead.
 
         Args:
             path: the file.
@@ -487,6 +489,9 @@ class LearnedConstraintModel(TensorDictModuleBase):
         observation_key = keys.get("observation_key")
         if "group" not in keys and isinstance(observation_key, tuple) and len(observation_key) == 2:
             keys["group"] = observation_key[0]  # a file saved without its group
+        out_key = keys.get("out_key")
+        if isinstance(out_key, tuple) and out_key[-1] == "constraint_grad":
+            keys["out_key"] = (*out_key[:-1], "constraint_jacobian")  # the key's former name
         if "group" in key_overrides:
             keys = {}
         keys.update(key_overrides)
@@ -509,11 +514,11 @@ class AnalyticConstraintModel(TensorDictModuleBase):
     """The environment's own first-order model of its constraints.
 
     Where the force is linear in the action, the env writes ``∂c_k(s')/∂a_i`` itself
-    as ``(group, "constraint_jacobian")`` ``[*, N, K, A]`` and this model passes it on
-    as ``(group, "constraint_grad")``, the key the safety layer reads.
+    as ``(group, "constraint_jacobian")`` ``[*, N, K, A]``, the key the safety layer
+    reads, and this model only checks that it is there.
 
     With an ``actuator`` (a force not linear in the action, such as the UAV's
-    thrust pointed by pitch and yaw), the env writes the sensitivity to the force,
+    thrust pointed by pitch and yaw), the env writes the jacobian in the force,
     ``J = ∂c_k(s')/∂F`` ``(group, "constraint_force_jacobian")`` ``[*, N, K, D]``, and
     the model linearizes at the action it reads, ``ā`` (the proposal ``ã``, or the
     layer's last iterate when it re-linearizes)::
@@ -522,20 +527,22 @@ class AnalyticConstraintModel(TensorDictModuleBase):
         ĉ_k = c_k + J_k·(F(ā_i) − F(ā_j))   (j the constraint's partner, if any)
 
     with the partner held at its own ``ā_j``. It writes ``g`` under ``out_key``,
-    ``ĉ`` under ``(group, "constraint_prediction")`` and the partner's sensitivity
-    ``−J_k·∂F/∂a(ā_j)`` under ``(group, "constraint_partner_grad")`` (read by the
+    ``ĉ`` under ``(group, "constraint_prediction")`` and the partner's jacobian
+    ``−J_k·∂F/∂a(ā_j)`` under ``(group, "constraint_partner_jacobian")`` (read by the
     joint projection).
 
     Keyword Args:
         group: the agents' group.
         actuator: the force map, ``None`` for an env that writes ``∂c/∂a``.
-        jacobian_key: key read without an actuator, ``(group, "constraint_jacobian")``.
-        out_key: key written, ``(group, "constraint_grad")`` by default.
+        jacobian_key: key read, ``(group, "constraint_jacobian")`` without an actuator
+            and ``(group, "constraint_force_jacobian")`` with one.
+        out_key: key of ``g``, ``(group, "constraint_jacobian")`` by default; without
+            an actuator the jacobian read is copied there only if the keys differ.
 
     Examples:
         >>> from tensordict import TensorDict
         >>> td = TensorDict({("agents", "constraint_jacobian"): torch.ones(2, 3, 4, 2)}, [2])
-        >>> AnalyticConstraintModel()(td)["agents", "constraint_grad"].shape
+        >>> AnalyticConstraintModel()(td)["agents", "constraint_jacobian"].shape
         torch.Size([2, 3, 4, 2])
         >>> from torchrl_safe_marl.envs.actuators import ThrustActuator
         >>> model = AnalyticConstraintModel(actuator=ThrustActuator(accel=2.0))
@@ -559,7 +566,7 @@ class AnalyticConstraintModel(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.actuator = actuator
-        self.out_key = _group_key(group, out_key, "constraint_grad")
+        self.out_key = _group_key(group, out_key, "constraint_jacobian")
         if actuator is None:
             self.jacobian_key = _group_key(group, jacobian_key, "constraint_jacobian")
             self.in_keys = [self.jacobian_key]
@@ -570,35 +577,39 @@ class AnalyticConstraintModel(TensorDictModuleBase):
         self.partner_key = (group, "constraint_partner")
         self.action_key = (group, "action")
         self.prediction_key = (group, "constraint_prediction")
-        self.partner_grad_key = (group, "constraint_partner_grad")
+        self.partner_jacobian_key = (group, "constraint_partner_jacobian")
         self.in_keys = [self.jacobian_key, self.constraint_key, self.partner_key, self.action_key]
-        self.out_keys = [self.out_key, self.prediction_key, self.partner_grad_key]
+        self.out_keys = [self.out_key, self.prediction_key, self.partner_jacobian_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        jacobian = tensordict.get(self.jacobian_key, None)
-        if jacobian is None:
+        given = tensordict.get(self.jacobian_key, None)  # ∂c/∂a, or ∂c/∂F with an actuator
+        if given is None:
             raise KeyError(
                 f"{self.jacobian_key} not found: the analytic constraint model needs an env "
                 "that writes its constraint jacobian (use LearnedConstraintModel otherwise)"
             )
         if self.actuator is None:
-            tensordict.set(self.out_key, jacobian)
+            if self.out_key != self.jacobian_key:
+                tensordict.set(self.out_key, given)
             return tensordict
+        force_jacobian = given  # J, [*, N, K, D]
         action = tensordict.get(self.action_key)  # ā, [*, N, A]
         partner = tensordict.get(self.partner_key)  # [*, N, K]
         force = self.actuator.force(action)  # [*, N, D]
-        force_grad = self.actuator.jacobian(action)  # [*, N, D, A]
+        actuator_jacobian = self.actuator.jacobian(action)  # ∂F/∂a, [*, N, D, A]
         has_partner = (partner >= 0).unsqueeze(-1)  # [*, N, K, 1]
         index = partner.clamp_min(0)
         partner_force = gather_agents(force, index) * has_partner  # [*, N, K, D]
-        partner_force_grad = gather_agents(force_grad, index)  # [*, N, K, D, A]
+        partner_actuator_jacobian = gather_agents(actuator_jacobian, index)  # [*, N, K, D, A]
         relative_force = force.unsqueeze(-2) - partner_force
-        prediction = tensordict.get(self.constraint_key) + (jacobian * relative_force).sum(-1)
-        grad = (jacobian.unsqueeze(-1) * force_grad.unsqueeze(-3)).sum(-2)  # [*, N, K, A]
-        partner_grad = -(jacobian.unsqueeze(-1) * partner_force_grad).sum(-2) * has_partner
-        tensordict.set(self.out_key, grad)
+        prediction = tensordict.get(self.constraint_key) + (force_jacobian * relative_force).sum(-1)
+        jacobian = (force_jacobian.unsqueeze(-1) * actuator_jacobian.unsqueeze(-3)).sum(-2)
+        partner_jacobian = (
+            -(force_jacobian.unsqueeze(-1) * partner_actuator_jacobian).sum(-2) * has_partner
+        )
+        tensordict.set(self.out_key, jacobian)  # [*, N, K, A]
         tensordict.set(self.prediction_key, prediction)
-        tensordict.set(self.partner_grad_key, partner_grad)
+        tensordict.set(self.partner_jacobian_key, partner_jacobian)
         return tensordict
 
 

@@ -31,9 +31,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_safe_marl.modules import action_bounds_from_spec
 from torchrl_safe_marl.safety.constraint_model import gather_agents
 from torchrl_safe_marl.safety.projection import (
     DEFAULT_MAX_ITER,
@@ -55,21 +56,11 @@ def _key(group: str, key: NestedKey | None, *default: str) -> NestedKey:
     return (group, *default) if key is None else key
 
 
-def _bounds_from_spec(spec: TensorSpec) -> tuple[Tensor, Tensor]:
-    """``low``/``high`` of a bounded action spec, stripped of repeated batch dims."""
-    if not isinstance(spec, Bounded):
-        raise ValueError(f"action_spec must be a Bounded spec, got {type(spec).__name__}")
-    low, high = spec.space.low, spec.space.high
-    while low.dim() > 1 and bool((low == low[:1]).all()) and bool((high == high[:1]).all()):
-        low, high = low[0], high[0]
-    return low, high
-
-
 class SafetyLayer(TensorDictModuleBase):
     """Projects the agents' actions onto their linearized safety constraints.
 
     Reads the action ``ã`` ``[*, N, A]``, the constraint values ``c`` ``[*, N, K]``
-    (safe iff ``c_k ≤ C_k``) and their sensitivities ``g`` ``[*, N, K, A]``, which the
+    (safe iff ``c_k ≤ C_k``) and their jacobian ``g = ∂c/∂a`` ``[*, N, K, A]``, which the
     ``constraint_model`` writes from its own inputs (the observation for
     :class:`~torchrl_safe_marl.safety.constraint_model.LearnedConstraintModel`, the
     env's jacobian for
@@ -90,8 +81,8 @@ class SafetyLayer(TensorDictModuleBase):
     critic-evaluated action is ``a*``; see the module docstring.
 
     Args:
-        constraint_model: a TensorDict module writing ``grad_key``; ``None`` when the
-            tensordict already holds the sensitivities.
+        constraint_model: a TensorDict module writing ``jacobian_key``; ``None`` when the
+            tensordict already holds the jacobian.
 
     Keyword Args:
         group: the agents' group (``"agents"``; TorchRL's ``PettingZooWrapper`` names
@@ -119,10 +110,10 @@ class SafetyLayer(TensorDictModuleBase):
             (only where the model reads the action, i.e. where the action acts
             nonlinearly; the ``"qp"`` solver then also holds each pair partner at its
             last iterate).
-        action_key, action_raw_key, constraint_key, grad_key, partner_key,
+        action_key, action_raw_key, constraint_key, jacobian_key, partner_key,
         safety_key: the keys, by default ``(group, "action")``,
             ``(group, "action_raw")``, ``(group, "constraint")``, the model's output
-            key or ``(group, "constraint_grad")``, ``(group, "constraint_partner")``
+            key or ``(group, "constraint_jacobian")``, ``(group, "constraint_partner")``
             (read by ``"joint"``) and ``(group, "safety")``.
 
     Examples:
@@ -161,7 +152,7 @@ class SafetyLayer(TensorDictModuleBase):
         action_key: NestedKey | None = None,
         action_raw_key: NestedKey | None = None,
         constraint_key: NestedKey | None = None,
-        grad_key: NestedKey | None = None,
+        jacobian_key: NestedKey | None = None,
         partner_key: NestedKey | None = None,
         safety_key: NestedKey | None = None,
     ) -> None:
@@ -185,12 +176,12 @@ class SafetyLayer(TensorDictModuleBase):
         self.action_key = _key(group, action_key, "action")
         self.action_raw_key = _key(group, action_raw_key, "action_raw")
         self.constraint_key = _key(group, constraint_key, "constraint")
-        if grad_key is None and constraint_model is not None:
-            grad_key = constraint_model.out_keys[0]
-        self.grad_key = _key(group, grad_key, "constraint_grad")
+        if jacobian_key is None and constraint_model is not None:
+            jacobian_key = constraint_model.out_keys[0]
+        self.jacobian_key = _key(group, jacobian_key, "constraint_jacobian")
         self.partner_key = _key(group, partner_key, "constraint_partner")
         self.prediction_key = (group, "constraint_prediction")
-        self.partner_grad_key = (group, "constraint_partner_grad")
+        self.partner_jacobian_key = (group, "constraint_partner_jacobian")
         # a model that reads the action linearizes at it: the layer can re-linearize
         self.linearizes_at_action = constraint_model is not None and self.action_key in list(
             constraint_model.in_keys
@@ -202,14 +193,20 @@ class SafetyLayer(TensorDictModuleBase):
         self.correction_key = (*safety, "correction")
         self.violation_key = (*safety, "violation")
         if action_spec is not None:
-            low, high = _bounds_from_spec(action_spec)
+            low, high = action_bounds_from_spec(action_spec, shared=True)
         self.register_buffer("thresholds", torch.as_tensor(thresholds, dtype=torch.float32))
         self.register_buffer("low", None if low is None else torch.as_tensor(low).float())
         self.register_buffer("high", None if high is None else torch.as_tensor(high).float())
         model_keys = [] if constraint_model is None else list(constraint_model.in_keys)
-        grad_in = [] if constraint_model is not None else [self.grad_key]
+        jacobian_in = [] if constraint_model is not None else [self.jacobian_key]
         partner_in = [self.partner_key] if solver == "joint" else []
-        self.in_keys = [*model_keys, *grad_in, self.constraint_key, self.action_key, *partner_in]
+        self.in_keys = [
+            *model_keys,
+            *jacobian_in,
+            self.constraint_key,
+            self.action_key,
+            *partner_in,
+        ]
         model_out = [] if constraint_model is None else list(constraint_model.out_keys)
         self.out_keys = [
             *model_out,
@@ -231,19 +228,19 @@ class SafetyLayer(TensorDictModuleBase):
         self,
         action: Tensor,
         constraint: Tensor,
-        grad: Tensor,
+        jacobian: Tensor,
         partner: Tensor | None = None,
-        partner_grad: Tensor | None = None,
+        partner_jacobian: Tensor | None = None,
     ) -> ProjectionResult:
         """The projection of ``action`` ``[*, N, A]``, without reading a tensordict.
 
         Args:
             action: ``ã``, ``[*, N, A]``.
             constraint: ``c``, ``[*, N, K]``.
-            grad: ``g``, ``[*, N, K, A]``.
+            jacobian: ``g``, ``[*, N, K, A]``.
             partner: ``[*, N, K]`` partner indices (``"joint"`` only; ``None``: none).
-            partner_grad: the partners' sensitivities ``[*, N, K, A]`` (``"joint"``
-                only; ``None``: the negated ``grad``).
+            partner_jacobian: ``∂c/∂a`` of each constraint's partner ``[*, N, K, A]``
+                (``"joint"`` only; ``None``: the negated ``jacobian``).
 
         Returns:
             the :class:`~torchrl_safe_marl.safety.projection.ProjectionResult`, the
@@ -254,25 +251,27 @@ class SafetyLayer(TensorDictModuleBase):
         high = None if self.high is None else self.high.to(action.dtype)
         options = {"tol": self.tol, "max_iter": self.max_iter, "soft": self.soft, "rho": self.rho}
         if self.solver == "closed_form":
-            out = closed_form_projection(action, constraint, grad, threshold, tol=self.tol)
+            out = closed_form_projection(action, constraint, jacobian, threshold, tol=self.tol)
             clipped = out.action
             if low is not None:
                 clipped = torch.maximum(clipped, low)
             if high is not None:
                 clipped = torch.minimum(clipped, high)
-            excess = constraint + (grad * clipped.unsqueeze(-2)).sum(-1) - threshold
+            excess = constraint + (jacobian * clipped.unsqueeze(-2)).sum(-1) - threshold
             violation = torch.relu(excess).amax(-1) if excess.shape[-1] else excess.sum(-1) * 0
             return out._replace(action=clipped, violation=violation, feasible=violation <= self.tol)
         if self.solver == "qp":
-            return qp_projection(action, constraint, grad, threshold, low=low, high=high, **options)
+            return qp_projection(
+                action, constraint, jacobian, threshold, low=low, high=high, **options
+            )
         if partner is None:
             partner = torch.full(constraint.shape, -1, dtype=torch.long, device=constraint.device)
         return joint_projection(
             action,
             constraint,
-            grad,
+            jacobian,
             partner,
-            partner_grad,
+            partner_jacobian,
             threshold,
             low=low,
             high=high,
@@ -287,9 +286,9 @@ class SafetyLayer(TensorDictModuleBase):
 
         Args:
             tensordict: holds the action, the constraint values and the inputs of the
-                constraint model (or the sensitivities under ``grad_key``).
+                constraint model (or the jacobian under ``jacobian_key``).
             use_model: run the constraint model first (``False`` when the
-                sensitivities were written by someone else).
+                jacobian was written by someone else).
 
         Returns:
             ``tensordict``.
@@ -328,22 +327,22 @@ class SafetyLayer(TensorDictModuleBase):
         model is linear in the action, ``ĉ = c + gᵀā``, and the offset is ``c``.
         """
         constraint = tensordict.get(self.constraint_key)
-        grad = tensordict.get(self.grad_key, None)
-        if grad is None:
+        jacobian = tensordict.get(self.jacobian_key, None)
+        if jacobian is None:
             raise KeyError(
-                f"{self.grad_key} not found: give the layer a constraint model or write the "
-                "constraint sensitivities into the tensordict"
+                f"{self.jacobian_key} not found: give the layer a constraint model or write the "
+                "constraint jacobian into the tensordict"
             )
         joint = self.solver == "joint"
         partner = tensordict.get(self.partner_key, None) if joint else None
-        partner_grad = tensordict.get(self.partner_grad_key, None) if joint else None
+        partner_jacobian = tensordict.get(self.partner_jacobian_key, None) if joint else None
         prediction = tensordict.get(self.prediction_key, None)
         if prediction is not None:
-            constraint = prediction - (grad * point.unsqueeze(-2)).sum(-1)
-            if joint and partner_grad is not None:
+            constraint = prediction - (jacobian * point.unsqueeze(-2)).sum(-1)
+            if joint and partner_jacobian is not None:
                 partner_point = gather_agents(point, partner.clamp_min(0))  # [*, N, K, A]
-                constraint = constraint - (partner_grad * partner_point).sum(-1)
-        return self.project(action, constraint, grad, partner, partner_grad)
+                constraint = constraint - (partner_jacobian * partner_point).sum(-1)
+        return self.project(action, constraint, jacobian, partner, partner_jacobian)
 
 
 class SafetyTransform(Transform):
@@ -351,7 +350,7 @@ class SafetyTransform(Transform):
 
     On the inverse path (``_inv_call``, run by ``TransformedEnv`` before
     ``base_env.step``) the action of the tensordict is replaced by the layer's
-    ``a*``; the constraint values ``c(s_t)`` and sensitivities are read from the same
+    ``a*``; the constraint values ``c(s_t)`` and their jacobian are read from the same
     tensordict, i.e. the observation of time ``t`` that the env wrote at reset or at
     the previous step, or computed from it by ``constraint_fn``.
 
@@ -378,7 +377,7 @@ class SafetyTransform(Transform):
         constraint_fn: ``constraint_fn(tensordict) -> (c [*, N, K], jacobian [*, N, K, A]
             or None[, partner [*, N, K]])`` computing the constraints from the
             tensordict when the env does not write them; with ``None`` as jacobian the
-            layer's constraint model computes the sensitivities, and the optional
+            layer's constraint model computes the jacobian, and the optional
             partner indices feed the ``"joint"`` solver.
         num_constraints: ``K`` for the specs when the env's observation spec has no
             ``layer.constraint_key`` (by default ``constraint_fn`` is evaluated once on
@@ -429,7 +428,7 @@ class SafetyTransform(Transform):
             constraint, jacobian, *partner = self.constraint_fn(tensordict)
             tensordict.set(self.layer.constraint_key, constraint)
             if jacobian is not None:
-                tensordict.set(self.layer.grad_key, jacobian)
+                tensordict.set(self.layer.jacobian_key, jacobian)
                 use_model = False
             if partner and partner[0] is not None:
                 tensordict.set(self.layer.partner_key, partner[0])

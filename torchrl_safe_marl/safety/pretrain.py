@@ -30,7 +30,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.envs.actuators import Actuator
 from torchrl_safe_marl.safety.constraint_model import LearnedConstraintModel
-from torchrl_safe_marl.safety.projection import _one_thread
+from torchrl_safe_marl.safety.qp.driver import _one_thread
 
 __all__ = ["FitReport", "collect_transitions", "evaluate_constraint_model", "fit_constraint_model"]
 
