@@ -6,8 +6,8 @@ UAV task at N = 5), MADDPG (``safety=off``) and Safe-MADDPG
 constraint model g(o; w_k) fitted on random-action episodes first, or on the UAV
 the analytic model linearized at the proposed action (:data:`SAFETY`), the exact QP
 over all constraints and the action box, soft constraints with ρ = 100, and the
-critic learning Q of the policy's proposed action ã, ``safety.critic_action=proposed``,
-charged β‖a* − ã‖, ``safety.correction_penalty``, with the task's β of
+critic learning Q of the policy's proposed action ã, ``algo.critic_action=proposed``,
+charged β‖a* − ã‖, ``algo.correction_penalty``, with the task's β of
 :data:`CORRECTION_PENALTY`),
 each setting as a Hydra multirun of ``python -m torchrl_safe_marl.train`` (joblib
 launcher) with the default run's other settings and ``--frames`` env frames. Agents
@@ -78,7 +78,7 @@ ENVS = {
     "uav": ["env=uav", "env.n_agents=5", "env.constraint_margin=0.03"],
 }
 MADDPG, SAFE = "MADDPG", "Safe-MADDPG"
-LAYER = ["safety.solver=qp", "safety.soft=true", "safety.critic_action=proposed"]
+LAYER = ["safety.solver=qp", "safety.soft=true", "algo.critic_action=proposed"]
 # The constraint model per task: the learned g(o; w_k) where the env's force is linear
 # in the action; on the UAV the analytic model linearized at the proposed action.
 SAFETY = {
@@ -91,8 +91,8 @@ SETTINGS = (MADDPG, SAFE)
 # conflict the agents can avoid by coordinating, and a full charge teaches them to;
 # beside static obstacles the layer must also move agents around the obstacles, and a
 # full charge teaches them to keep away from the obstacles and the landmarks beside
-# them, so the charge is lower. Chosen on seed 0 pilots (README, "Does it make MADDPG
-# safe?"); the UAV keeps the layer's default.
+# them, so the charge is lower. Chosen on seed 0 pilots (docs/results.md, "Safe-MADDPG";
+# docs/safety.md, "What the critic learns"); the UAV keeps the algorithm's default.
 CORRECTION_PENALTY = {"navigation": 1.0, "obstacles": 0.3, "uav": 0.3}
 
 
@@ -100,7 +100,7 @@ def setting_overrides(env: str, setting: str) -> list[str]:
     """The overrides of one setting on one env."""
     if setting == MADDPG:
         return ["safety=off"]
-    return [*SAFETY[env], *LAYER, f"safety.correction_penalty={CORRECTION_PENALTY[env]}"]
+    return [*SAFETY[env], *LAYER, f"algo.correction_penalty={CORRECTION_PENALTY[env]}"]
 
 
 EVAL_REDUCTION, TRAIN_REDUCTION, REWARD_TOLERANCE = 0.9, 0.8, 0.1
@@ -298,7 +298,7 @@ def main() -> None:
     )
     parser.add_argument("--scripted-worlds", type=int, default=64)
     parser.add_argument(
-        "--frames", type=int, default=700_000, help="env frames per run (700k: the README's runs)"
+        "--frames", type=int, default=700_000, help="env frames per run (700k: the runs of docs/results.md)"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
     parser.add_argument(

@@ -138,7 +138,7 @@ def test_open_groups_take_the_parameters_of_their_kind() -> None:
         (["buffer.storage=disk"], "buffer.storage='disk' is unknown; known: ['memory', 'memmap']"),
         (["algo.others_actions=mean"], "algo.others_actions='mean' is unknown; known: "),
         (["safety=layer", "safety.model=exact"], "safety.model='exact' is unknown; known: "),
-        (["safety=layer", "safety.critic_action=raw"], "safety.critic_action='raw' is unknown"),
+        (["safety=layer", "algo.critic_action=raw"], "algo.critic_action='raw' is unknown"),
         (
             ["safety=layer", "safety.pretrain.behaviour=expert"],
             "safety.pretrain.behaviour='expert'",
@@ -152,8 +152,8 @@ def test_open_groups_take_the_parameters_of_their_kind() -> None:
         (["algo.tau=0"], "algo.tau=0.0 must be in (0, 1]"),
         (["algo=reinforce", "algo.lmbda=-0.5"], "algo.lmbda=-0.5 must be in [0, 1]"),
         (
-            ["safety=layer", "safety.correction_penalty=-1"],
-            "safety.correction_penalty=-1.0 must be at least 0",
+            ["safety=layer", "algo.correction_penalty=-1"],
+            "algo.correction_penalty=-1.0 must be at least 0",
         ),
         (
             ["collector=multi_sync", "collector.num_workers=0"],

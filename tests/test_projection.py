@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
@@ -221,6 +221,7 @@ def test_projection_matches_active_set_enumeration(seed, n_constraints):
 
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), n_constraints=st.integers(1, 6), rho=st.floats(0.1, 1e3))
+@example(seed=0, n_constraints=5, rho=1.0)  # the box rows' start multiplier ρ − 1 was 0: NaN
 def test_soft_projection_is_always_finite(seed, n_constraints, rho):
     gen = torch.Generator().manual_seed(seed)
     action = torch.randn(32, 2, generator=gen) * 3

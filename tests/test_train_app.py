@@ -77,7 +77,7 @@ def test_every_env_config_builds_its_env(option: str) -> None:
         (["collector=multi_sync", "collector.num_workers=0"], "collector.num_workers"),
         (["exploration=ou", "exploration.theta=-1"], "exploration: theta must be positive"),
         (["+exploration.scale=2"], "exploration: .*unexpected keyword argument 'scale'"),
-        (["safety=layer", "safety.solver=newton"], "safety: unknown solver 'newton'"),
+        (["safety=layer", "safety.solver=newton"], "safety.solver='newton' is unknown"),
         (["safety=layer", "safety.model=exact"], "safety.model='exact' is unknown"),
         (["env.n_agents=0"], "env: n_agents must be at least 1, got 0"),
     ],
@@ -299,13 +299,13 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
 @pytest.mark.parametrize(
     ("critic_action", "stored"), [("executed", "action"), ("proposed", "action_raw")]
 )
-def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
+def test_replay_buffer_stores_the_action_named_by_algo_critic_action(
     critic_action: str, stored: str
 ) -> None:
     env, rollout = _rollout_through_the_layer()
     assert rollout["agents", "safety", "intervened"].any()
     keys = MADDPG.replay_keys(builders.agents_of(env))
-    transitions = _stored(env, rollout, f"safety.critic_action={critic_action}")
+    transitions = _stored(env, rollout, f"algo.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(
         transitions["agents", "action"], rollout["agents", stored].reshape(-1, 3, 2)
@@ -314,8 +314,8 @@ def test_replay_buffer_stores_the_action_named_by_safety_critic_action(
 
 def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> None:
     env, rollout = _rollout_through_the_layer()
-    plain = _stored(env, rollout, "safety.correction_penalty=0")
-    charged = _stored(env, rollout, "safety.correction_penalty=2.0")
+    plain = _stored(env, rollout, "algo.correction_penalty=0")
+    charged = _stored(env, rollout, "algo.correction_penalty=2.0")
     correction = rollout["agents", "safety", "correction"].reshape(-1, 3, 1)
     assert (correction > 0).any()
     torch.testing.assert_close(
@@ -324,8 +324,8 @@ def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> N
 
 
 def test_unknown_critic_action_fails_early_naming_the_key(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="safety.critic_action='raw'"):
-        train(compose_config([*TINY, "safety=layer", "safety.critic_action=raw"], tmp_path))
+    with pytest.raises(ConfigError, match="algo.critic_action='raw'"):
+        train(compose_config([*TINY, "safety=layer", "algo.critic_action=raw"], tmp_path))
 
 
 def test_learned_safety_model_is_fitted_saved_and_restored_by_evaluate(tmp_path: Path) -> None:

@@ -34,6 +34,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
+from torchrl_safe_marl.config_dir import compose_option
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import NavigationController
 from torchrl_safe_marl.safety import SafetyLayer
@@ -54,7 +55,6 @@ DEFAULTS = {
     "actor": "online",
     "layer": None,
 }
-SAFETY_LAYER_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "safety" / "layer.yaml"
 ACTORS = ("online", "target")
 TARGET_ACTOR_PREFIX = "target_actor_network_params."
 Policy = Callable[[TensorDictBase], TensorDictBase]
@@ -86,7 +86,7 @@ def parse_options(argv: list[str]) -> DictConfig:
 
 def added_layer(cfg: DictConfig, env: EnvBase, layer: str) -> SafetyLayer:
     """The app's safety layer with ``layer``'s model: ``analytic`` or a saved learned model."""
-    safety = OmegaConf.load(SAFETY_LAYER_CONFIG)
+    safety = compose_option("safety", "layer")
     if layer == "analytic":
         safety.model = "analytic"
     elif Path(layer).is_file():

@@ -202,19 +202,15 @@ class PretrainConfig:
 class SafetyLayerConfig(SafetyConfig):
     """``conf/safety/layer.yaml`` (and ``learned.yaml``).
 
-    ``solver`` is checked by :class:`~torchrl_safe_marl.safety.SafetyLayer` against
-    :data:`~torchrl_safe_marl.safety.SOLVERS` when the layer is built.
     """
 
     model: str = known("torchrl_safe_marl.training.builders:SAFETY_MODELS")
-    solver: str = MISSING
+    solver: str = known("torchrl_safe_marl.safety.layer:SOLVERS")
     soft: bool = MISSING
     rho: float = MISSING
     thresholds: Any = MISSING  # one C_k for all constraints, or one a constraint
     margin: float = MISSING
     iterations: int = MISSING
-    critic_action: str = known("torchrl_safe_marl.training.config:CRITIC_ACTIONS")
-    correction_penalty: float = at_least(0)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
 
 
@@ -245,6 +241,8 @@ class OffPolicyAlgoConfig(AlgoConfig):
     tau: float = within(0, 1, low_open=True)
     others_actions: str = known("torchrl_safe_marl.training.config:OTHERS_ACTIONS")
     policy_reg_coef: float = MISSING
+    critic_action: str = known("torchrl_safe_marl.algorithms.maddpg:CRITIC_ACTIONS")
+    correction_penalty: float = at_least(0)
 
 
 @dataclass

@@ -13,6 +13,7 @@ import os
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_safe_marl.config_dir import CONFIG_PATH
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 
@@ -22,7 +23,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     return Experiment(cfg).run()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra app; returns the final evaluation reward (for sweepers).
 

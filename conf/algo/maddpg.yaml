@@ -13,3 +13,7 @@ policy_reg_coef: 0.001     # 1e-3·mean(pre-tanh action²), the reference implem
 max_grad_norm: 0.5         # gradient clipping (reference implementation: 0.5)
 share_params: true         # one actor for all agents (homogeneous teams; learns faster on navigation)
 num_cells: [128, 128]      # actor hidden layers (seed 003's table 1; the MADDPG paper 2×64)
+# With a safety layer (safety=layer): what a stored transition holds (process_batch).
+critic_action: proposed    # the action the critic learns Q of: proposed (ã, the policy's) |
+                           # executed (a* of the layer, as the seeds; the policy then leans on the layer)
+correction_penalty: 0.3    # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)

@@ -1,11 +1,11 @@
 # Safe-MADDPG (seed 000): Dalal et al.'s safety layer after the exploration noise,
 #   a* = argmin ½‖a − ã‖²  s.t.  c_k(s) + g_k(o)ᵀa ≤ C_k − margin  (and the action box).
-# The executed action is a*; safety.critic_action says which one the critic learns Q of.
+# The executed action is a*; algo.critic_action says which one the critic learns Q of.
 defaults:
   - optional /schema@_here_: safety_layer
   - _self_
 enabled: true
-model: analytic          # analytic: the env's own sensitivity (constraint_jacobian, or on the UAV the
+model: analytic          # analytic: the env's own jacobian (constraint_jacobian, or on the UAV the
                          # thrust linearized at the proposal) | learned: g(o; w) fitted first
 solver: qp               # closed_form (Dalal prop. 1) | qp (all K constraints + box) | joint (pairs coupled)
 soft: true               # slack ε ≥ 0 with penalty rho·‖ε‖₁: always feasible (Sheebaelhamd et al. 2021)
@@ -14,10 +14,6 @@ thresholds: 0.0          # C_k: the env's constraints are safe iff c_k ≤ 0
 margin: 0.02             # tighten C_k by this much against the linearization error
 iterations: 1            # sequential linearization: re-linearize at a* and project again this
                          # many times in all (where the action acts nonlinearly, e.g. the UAV)
-critic_action: proposed  # the action stored and learned by the critic: proposed (ã) | executed (a*, as the
-                         # seeds; the policy then leans on the layer, see README "Does it make MADDPG safe?")
-correction_penalty: 0.3  # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)
-                         # (benchmarks/safety.py sets its own, by scenario)
 pretrain:                # safety.model=learned only: Dalal step 1, episodes of the behaviour below, then
                          # a fit of c' ≈ c + g(o)ᵀ(a − a_partner), the pair model with the partner's action
   episodes: 8000         # episodes collected (Dalal et al.: 1000; the transitions near a

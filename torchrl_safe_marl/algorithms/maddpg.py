@@ -23,7 +23,10 @@ from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic
 from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents
-from torchrl_safe_marl.training.config import CRITIC_ACTIONS, ConfigError, config_section
+from torchrl_safe_marl.training.config import config_section
+
+# ``algo.critic_action``: which action a stored transition holds when a safety layer acts
+CRITIC_ACTIONS = ("executed", "proposed")
 
 
 class MADDPG(Algorithm):
@@ -80,13 +83,10 @@ class MADDPG(Algorithm):
                 fused=True,
             ),
         }
-        self.critic_action = cfg.safety.get("critic_action", "executed")
-        self.correction_penalty = cfg.safety.get("correction_penalty", 0.0)
-        if self.critic_action not in CRITIC_ACTIONS:
-            raise ConfigError(
-                f"safety.critic_action={self.critic_action!r} is unknown; "
-                f"known: {list(CRITIC_ACTIONS)}"
-            )
+        # checked against CRITIC_ACTIONS by the config schema; checkpoints of runs
+        # configured before these keys moved to algo/ are only evaluated
+        self.critic_action = cfg.algo.get("critic_action", "executed")
+        self.correction_penalty = cfg.algo.get("correction_penalty", 0.0)
 
     def critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
         """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""

@@ -20,7 +20,6 @@ OTHERS_ACTIONS = ("batch", "policy")
 LOGGERS = ("tensorboard", "csv", "none")
 COLLECTORS = ("sync", "multi_sync")
 STORAGES = ("memory", "memmap")
-CRITIC_ACTIONS = ("executed", "proposed")
 
 
 class ConfigError(ValueError):

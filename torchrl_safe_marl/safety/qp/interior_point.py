@@ -78,7 +78,9 @@ class _InteriorPoint:
         y0 = ones.clone()
         if self.soft:
             y0[:, : self.n_rows] = min(math.sqrt(upper), 0.5 * upper)
-        z0 = (upper - y0) if self.soft else ones
+        # the slack multipliers ρ − y of the soft rows; the rows without a slack keep
+        # one (ρ − 1 there would be 0 for ρ = 1 and make the first μ NaN)
+        z0 = torch.where(self.slack_rows > 0, upper - y0, ones) if self.soft else ones
         self.x = torch.maximum(torch.minimum(problem.reference, problem.high), problem.low)
         self.s, self.y = 1.0 / y0, y0
         self.eps, self.z = 1.0 / z0, z0
