@@ -298,7 +298,10 @@ def main() -> None:
     )
     parser.add_argument("--scripted-worlds", type=int, default=64)
     parser.add_argument(
-        "--frames", type=int, default=700_000, help="env frames per run (700k: the runs of docs/results.md)"
+        "--frames",
+        type=int,
+        default=700_000,
+        help="env frames per run (700k: the runs of docs/results.md)",
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "safety")
     parser.add_argument(

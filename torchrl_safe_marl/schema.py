@@ -200,9 +200,7 @@ class PretrainConfig:
 
 @dataclass
 class SafetyLayerConfig(SafetyConfig):
-    """``conf/safety/layer.yaml`` (and ``learned.yaml``).
-
-    """
+    """``conf/safety/layer.yaml`` (and ``learned.yaml``)."""
 
     model: str = known("torchrl_safe_marl.training.builders:SAFETY_MODELS")
     solver: str = known("torchrl_safe_marl.safety.layer:SOLVERS")
