@@ -191,9 +191,12 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     except ConfigError as error:
         raise SystemExit(f"config error: {error}") from None
     except RuntimeError as error:  # a world override that changes the networks' sizes
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        cause = next((line for line in lines if "size mismatch" in line), lines[0])
         raise SystemExit(
-            f"the checkpoint's networks do not fit the world of {OmegaConf.to_container(options.world)}: "
-            f"{str(error).splitlines()[0]}"
+            "the checkpoint's networks do not fit the world of "
+            f"{OmegaConf.to_container(options.world)} (an observation that grows with the "
+            f"agents needs local observations, env.num_agent_neighbors): {cause}"
         ) from None
     torch.manual_seed(options.seed)
     algorithm, env = experiment.algorithm, experiment.eval_env

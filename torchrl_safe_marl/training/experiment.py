@@ -41,6 +41,8 @@ from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
 from torchrl_safe_marl.training.progress import PeriodicEvaluation, advance, progress_bar
 
+SPEC_BOUNDS = ("action_low", "action_high")  # state-dict keys that come from the env's spec
+
 
 class Callback:
     """Hooks into :meth:`Experiment.run`; every method does nothing by default."""
@@ -203,8 +205,20 @@ class Experiment:
         self.counters.update(state["counters"])
 
     def load_policy(self, state: dict[str, Any]) -> None:
-        """Only the policy (actor, exploration state, constraint model) of a checkpoint."""
-        self.algorithm.collection_policy.load_state_dict(state["policy"])
+        """Only the policy (actor, exploration state, constraint model) of a checkpoint.
+
+        The actor's action bounds (TorchRL ``TanhModule``'s ``*action_low`` and
+        ``*action_high`` buffers, one row an agent) are the env spec's, not learned: the
+        world's own are kept, so that a policy can be evaluated with more agents.
+        """
+        policy = self.algorithm.collection_policy
+        own = policy.state_dict()
+        policy.load_state_dict(
+            {
+                key: own[key] if key.endswith(SPEC_BOUNDS) and key in own else value
+                for key, value in state["policy"].items()
+            }
+        )
         self.counters.update(state["counters"])
 
     def checkpoint(self) -> Path:
