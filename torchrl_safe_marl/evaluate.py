@@ -23,6 +23,7 @@ a policy with local observations can be tested on more agents than it trained wi
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -39,7 +40,7 @@ from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import NavigationController
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.checkpoint import CheckpointError, load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes, mean_of
@@ -170,9 +171,26 @@ def save_gif(rollout: TensorDictBase, env: EnvBase, group: str, path: Path) -> P
     return path
 
 
+def _unusable(error: CheckpointError) -> SystemExit:
+    """A checkpoint or model file that cannot be read: one line naming it (the stack trace
+    with ``HYDRA_FULL_ERROR=1``, as for the training app)."""
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise error
+    return SystemExit(f"checkpoint error: {error}")
+
+
 def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """Evaluate ``checkpoint=PATH`` (see the module docstring); the metrics of each policy.
+
+    A checkpoint (or ``layer=`` model file) that is missing, truncated, corrupted, foreign
+    or holds anything but data ends the command with one line naming the file: it is read
+    with ``torch.load(weights_only=True)``, so nothing in it runs.
+    """
     options = parse_options(sys.argv[1:] if argv is None else argv)
-    state = load_checkpoint(options.checkpoint)
+    try:
+        state = load_checkpoint(options.checkpoint)
+    except CheckpointError as error:
+        raise _unusable(error) from None
     cfg = OmegaConf.create(state["config"])
     out = Path(options.out or Path(cfg.run_dir) / "evaluation")
     out.mkdir(parents=True, exist_ok=True)
@@ -190,6 +208,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         experiment.load_policy(state)
     except ConfigError as error:
         raise SystemExit(f"config error: {error}") from None
+    except CheckpointError as error:  # a learned model file (safety.pretrain.load)
+        raise _unusable(error) from None
     except RuntimeError as error:  # a world override that changes the networks' sizes
         lines = [line.strip() for line in str(error).splitlines() if line.strip()]
         cause = next((line for line in lines if "size mismatch" in line), lines[0])
@@ -207,7 +227,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     if options.layer == "off":
         safety = None
     elif options.layer is not None:
-        safety = added_layer(cfg, env, str(options.layer))
+        try:
+            safety = added_layer(cfg, env, str(options.layer))
+        except CheckpointError as error:
+            raise _unusable(error) from None
     max_steps = cfg.env.max_steps
 
     policies = {

@@ -19,6 +19,7 @@ tensordict, which is what :class:`~torchrl_safe_marl.safety.layer.SafetyLayer` r
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from torchrl_safe_marl.envs.actuators import Actuator
+from torchrl_safe_marl.training.checkpoint import CheckpointError, read_data
 
 __all__ = ["AnalyticConstraintModel", "ConstraintModelConfig", "LearnedConstraintModel"]
 
@@ -456,7 +458,11 @@ class LearnedConstraintModel(TensorDictModuleBase):
         return tensordict
 
     def save(self, path: str | Path) -> None:
-        """Save the weights and the configuration that rebuilds the model."""
+        """Save the weights and the configuration that rebuilds the model.
+
+        The file holds data only (tensors, numbers, strings, tuples of strings), written
+        to a temporary file and renamed, so that it is never left truncated.
+        """
         keys = {
             "group": self.group,
             "observation_key": self.observation_key,
@@ -465,9 +471,16 @@ class LearnedConstraintModel(TensorDictModuleBase):
             "constraint_key": self.constraint_key,
             "partner_key": self.partner_key,
         }
-        torch.save(
-            {"config": asdict(self.config), "keys": keys, "state_dict": self.state_dict()}, path
-        )
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            torch.save(
+                {"config": asdict(self.config), "keys": keys, "state_dict": self.state_dict()},
+                tmp,
+            )
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path, **key_overrides: NestedKey) -> LearnedConstraintModel:
@@ -477,13 +490,29 @@ class LearnedConstraintModel(TensorDictModuleBase):
         files saved when the model wrote ``(group, "constraint_grad")`` write
         ``(group, "constraint_jacobian")`` instead.
 
+        The file is read with ``torch.load(weights_only=True)``
+        (:func:`~torchrl_safe_marl.training.checkpoint.read_data`): nothing in it runs.
+
         Args:
             path: the file.
             **key_overrides: ``group=``, ``observation_key=``, ``out_key=``,
                 ``action_key=``, ``constraint_key=`` or ``partner_key=`` to read and
                 write other keys than the saved ones.
+
+        Raises:
+            CheckpointError: one line naming the file, when it is missing, truncated,
+                corrupted, holds anything but data or is not a saved constraint model.
         """
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = read_data(path, "constraint model")
+        if not (
+            isinstance(payload, dict)
+            and isinstance(payload.get("config"), dict)
+            and isinstance(payload.get("keys"), dict)
+            and isinstance(payload.get("state_dict"), dict)
+        ):
+            raise CheckpointError(
+                f"{path} is not a saved constraint model (no config, keys and state_dict)"
+            )
         config = payload["config"]
         keys = dict(payload["keys"])
         observation_key = keys.get("observation_key")
@@ -506,7 +535,13 @@ class LearnedConstraintModel(TensorDictModuleBase):
             partner_observation=config.get("partner_observation", False),
             **keys,
         )
-        model.load_state_dict(payload["state_dict"])
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except RuntimeError as error:
+            first = next((line.strip() for line in str(error).splitlines()[1:] if line.strip()), "")
+            raise CheckpointError(
+                f"{path}: the saved weights do not fit the saved config: {first[:200]}"
+            ) from None
         return model
 
 

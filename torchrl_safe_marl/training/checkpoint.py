@@ -1,42 +1,286 @@
-"""Checkpoints: networks, optimisers, exploration state and counters in one file.
+"""Checkpoints: data only, written atomically, read without running anything.
 
-A checkpoint is written to a temporary file and then renamed, so an interrupted
-save never leaves a truncated file, and each save gets its own name
-(``checkpoint_<frames>.pt``), so no earlier checkpoint is overwritten; ``last.pt``
-is a copy of the newest.
+A checkpoint holds tensors, numbers, strings, ``None`` and plain containers (dicts,
+lists, tuples) and nothing else: the networks', optimisers' and exploration modules'
+state dicts, the counters, the resolved config as YAML text, the random-number states
+as tensors and numbers (:func:`rng_state`), the envs' episodes in progress and, with
+``checkpoint.buffer=true``, the replay buffer's storage. :func:`save_checkpoint` refuses
+anything else before writing (:func:`check_data`), and :func:`load_checkpoint` reads with
+``torch.load(weights_only=True)``, whose unpickler builds no other object and calls no
+function: a file that holds one (a pickled ``os.system`` call, say) is refused with one
+line naming the file, as is a truncated, corrupted or foreign file
+(:class:`CheckpointError`). :func:`read_data` does the same for any data file (the
+learned constraint model's ``constraint_model.pt``).
+
+A checkpoint is written to a temporary file in its directory and then renamed, so an
+interrupted or failed save (a full disk) never leaves a truncated checkpoint and the
+previous one stays as it was; each save gets its own name
+(``checkpoint_<frames>.pt``), so no earlier checkpoint is overwritten; ``last.pt`` is the
+newest (a hard link to it where the file system has them, else a copy), replaced
+atomically too.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
+import pickle
+import random
+import re
 import shutil
+import zipfile
+from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+# version 1: the networks, optimisers, exploration state, counters and config;
+# version 2 adds the run's state for an exact resume ("run") and optionally "buffer"
+READABLE_VERSIONS = (1, 2)
+CHECKPOINT_PATTERN = re.compile(r"checkpoint_(\d+)\.pt")
+DATA = (
+    "tensors, numbers, strings and plain containers (dicts, lists, tuples); "
+    "nothing in the file was run"
+)
+
+
+class CheckpointError(Exception):
+    """A checkpoint (or another data file) that cannot be read or written: one line,
+    naming the file and what is wrong with it."""
+
+
+class MissingCheckpoint(CheckpointError, FileNotFoundError):
+    """No checkpoint where one was given."""
+
+
+# ------------------------------------------------------------------------ plain data
+
+_LEAVES = (torch.Tensor, str, bytes, int, float, bool, type(None), torch.dtype, torch.device)
+
+
+def check_data(value: Any, where: str = "") -> None:
+    """Raise ``TypeError`` naming the first entry of ``value`` that is not plain data.
+
+    Plain data: tensors, numbers, strings, bytes, ``None``, dtypes and devices, in dicts
+    (with string or number keys), lists, tuples and ``torch.Size``.
+    """
+    if isinstance(value, _LEAVES):
+        return
+    if type(value) in (dict, OrderedDict):
+        for key, item in value.items():
+            if not isinstance(key, str | int):
+                raise TypeError(f"{where or 'the state'} has a key of type {type(key).__name__}")
+            check_data(item, f"{where}.{key}" if where else str(key))
+        return
+    if type(value) in (list, tuple, torch.Size):
+        for index, item in enumerate(value):
+            check_data(item, f"{where}[{index}]")
+        return
+    raise TypeError(f"{where or 'the state'} is a {type(value).__module__}.{type(value).__name__}")
+
+
+def to_data(value: Any) -> Any:
+    """``value`` with numpy arrays as tensors and numpy scalars as Python numbers."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.array(value))  # a contiguous copy
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {key: to_data(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(to_data(item) for item in value)
+    return value
+
+
+def to_numpy(value: Any) -> Any:
+    """The inverse of :func:`to_data`: tensors as numpy arrays."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy().copy()
+    if isinstance(value, Mapping):
+        return {key: to_numpy(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(to_numpy(item) for item in value)
+    return value
+
+
+def rng_state() -> dict[str, Any]:
+    """The process's random-number states (torch, CUDA, numpy's global, Python's) as data."""
+    version, internal, gauss_next = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": to_data(np.random.get_state(legacy=False)),
+        "python": {
+            "version": version,
+            "internal": torch.tensor(internal, dtype=torch.int64),
+            "gauss_next": gauss_next,
+        },
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(to_numpy(state["numpy"]))
+    python = state["python"]
+    random.setstate(
+        (python["version"], tuple(int(x) for x in python["internal"]), python["gauss_next"])
+    )
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------- files
+
+
+def _gb(nbytes: int) -> str:
+    return f"{nbytes / 1e9:,.1f} GB" if nbytes >= 1e9 else f"{nbytes / 1e6:,.0f} MB"
+
+
+def _remove(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        path.unlink()
+
+
+def _write_failure(path: Path, error: OSError, previous: Path | None) -> CheckpointError:
+    reason = error.strerror or str(error) or type(error).__name__
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        with contextlib.suppress(OSError):
+            reason += f" ({_gb(shutil.disk_usage(path.parent).free)} free)"
+    kept = (
+        f"; the previous checkpoint {previous} is intact"
+        if previous is not None
+        else "; no earlier checkpoint of this run"
+    )
+    return CheckpointError(f"cannot write the checkpoint {path}: {reason}{kept}")
 
 
 def save_checkpoint(directory: Path, frames: int, state: dict[str, Any]) -> Path:
-    """Write ``state`` as ``directory/checkpoint_<frames>.pt`` and ``last.pt``."""
-    directory.mkdir(parents=True, exist_ok=True)
+    """Write ``state`` as ``directory/checkpoint_<frames>.pt`` and ``last.pt``.
+
+    Raises:
+        CheckpointError: when ``state`` holds anything but plain data (before writing),
+            or when the file cannot be written (a full disk, a directory that cannot be
+            created or written), naming the file and the cause; the temporary file is
+            removed and the previous checkpoint stays as it was.
+    """
+    state = {"version": CHECKPOINT_VERSION, **state}
+    try:
+        check_data(state)
+    except TypeError as error:
+        raise CheckpointError(
+            f"refusing to write a checkpoint that is not data only: {error}"
+        ) from None
+    directory = Path(directory)
     path = directory / f"checkpoint_{frames:09d}.pt"
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save({"version": CHECKPOINT_VERSION, **state}, tmp)
-    os.replace(tmp, path)
-    shutil.copyfile(path, directory / "last.pt.tmp")
-    os.replace(directory / "last.pt.tmp", directory / "last.pt")
+    last = directory / "last.pt"
+    previous = newest_checkpoint(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise _write_failure(path, error, previous) from error
+    for target, write in (
+        (path, lambda tmp: torch.save(state, tmp)),
+        (last, lambda tmp: _link_or_copy(path, tmp)),
+    ):
+        tmp = target.with_name(target.name + ".tmp")
+        try:
+            write(tmp)
+            _fsync(tmp)
+            os.replace(tmp, target)
+        except OSError as error:
+            _remove(tmp)
+            if target == last:  # the new checkpoint is whole; last.pt is the previous one
+                previous = path
+            raise _write_failure(target, error, previous) from error
+        except BaseException:
+            _remove(tmp)
+            raise
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`.
+def _link_or_copy(source: Path, target: Path) -> None:
+    _remove(target)
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as file:
+        os.fsync(file.fileno())
+
+
+def newest_checkpoint(directory: Path | str) -> Path | None:
+    """The checkpoint of the most frames in ``directory`` (a run's ``checkpoints``)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None
+    found = [
+        (int(match.group(1)), path)
+        for path in directory.iterdir()
+        if (match := CHECKPOINT_PATTERN.fullmatch(path.name)) and path.is_file()
+    ]
+    return max(found)[1] if found else None
+
+
+def read_data(path: str | Path, what: str = "checkpoint") -> Any:
+    """The content of a file written by ``torch.save`` that holds plain data only.
+
+    Read with ``torch.load(weights_only=True)``: no object but tensors, numbers,
+    strings and containers is built and no function is called.
 
     Raises:
-        FileNotFoundError: naming the path when it does not exist.
-        ValueError: when the file is not one of our checkpoints.
+        MissingCheckpoint: there is no file at ``path``.
+        CheckpointError: the file is empty, truncated, corrupted, not a PyTorch file, or
+            holds anything but plain data; one line naming the file.
     """
+    path = Path(path)
+    if not path.is_file():
+        raise MissingCheckpoint(f"no {what} at {path}")
+
+    def refuse(reason: str) -> CheckpointError:
+        return CheckpointError(f"{path} is not a usable {what}: {reason}")
+
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise refuse("the file is empty")
+        if not zipfile.is_zipfile(path):
+            raise refuse(
+                f"not a PyTorch file ({size:,} bytes without the zip archive torch.save "
+                "writes): truncated, corrupted or another kind of file"
+            )
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except CheckpointError:
+        raise
+    except pickle.UnpicklingError as error:
+        cause = str(error.__context__ or error)
+        found = re.search(r"GLOBAL (\S+)", cause)
+        held = f"a Python object ({found.group(1)})" if found else "content other than data"
+        raise refuse(f"it holds {held}; a {what} may hold only {DATA}") from None
+    except OSError as error:
+        raise refuse(error.strerror or str(error)) from None
+    except (RuntimeError, EOFError, ValueError, KeyError, IndexError, TypeError) as error:
+        first = next((line for line in str(error).splitlines() if line.strip()), "")
+        raise refuse(f"truncated or corrupted ({first[:200] or type(error).__name__})") from None
+    try:
+        check_data(content)
+    except TypeError as error:
+        raise refuse(f"{error}; a {what} may hold only {DATA}") from None
+    return content
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """``path`` itself, or for a run directory its ``checkpoints/last.pt``."""
     path = Path(path)
     if path.is_dir():
         path = (
@@ -44,11 +288,34 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             if (path / "checkpoints").is_dir()
             else path / "last.pt"
         )
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(
-            f"{path} is not a torchrl_safe_marl checkpoint (version {CHECKPOINT_VERSION})"
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint` (or a run directory's newest).
+
+    Raises:
+        MissingCheckpoint: naming the path when it does not exist.
+        CheckpointError: when the file is not one of our checkpoints (see
+            :func:`read_data`), or lacks what every checkpoint holds.
+    """
+    path = resolve_checkpoint(path)
+    state = read_data(path)
+    if not isinstance(state, dict) or state.get("version") not in READABLE_VERSIONS:
+        found = state.get("version") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(
+            f"{path} is not a torchrl_safe_marl checkpoint (versions {list(READABLE_VERSIONS)}; "
+            f"found {found!r})"
         )
+    problems = []
+    if not isinstance(state.get("config"), str):
+        problems.append("no config")
+    counters = state.get("counters")
+    if not (isinstance(counters, dict) and isinstance(counters.get("frames"), int)):
+        problems.append("no frame counter")
+    for key in ("policy", "loss", "optimizers"):
+        if not isinstance(state.get(key), dict):
+            problems.append(f"no {key}")
+    if problems:
+        raise CheckpointError(f"{path} is an incomplete checkpoint: {', '.join(problems)}")
     return state
