@@ -1,8 +1,11 @@
 """Summarise a sweep: ``python -m torchrl_safe_marl.report <multirun dir> [<multirun dir> ...]``.
 
-Reads the TensorBoard event files of every run under the directories (each run is a
-folder holding ``.hydra/overrides.yaml`` and ``tensorboard/``; several directories
-read back as one study, e.g. a setting swept later beside the first sweep's), groups
+Reads the curves of every run under the directories, logged with ``logger=tensorboard``
+(event files under ``tensorboard/``) or ``logger=csv`` (TorchRL's CSV files under
+``csv/scalars/``); each run is a folder holding ``.hydra/overrides.yaml`` and either
+(several directories read back as one study, e.g. a setting swept later beside the
+first sweep's). A run resumed in its own directory logged some frames twice (those
+after its last checkpoint); the value logged last counts. The report groups
 the runs by their overrides without ``seed``, and prints a markdown table of the final
 evaluation metrics (mean ± std over seeds per setting), with each team's reward where
 the runs logged one. Learning curves (mean with a ±1 std band over seeds) are saved
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,21 +41,45 @@ class Run:
     scalars: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
+CSV_SCALARS = ("csv", "scalars")  # <run_dir>/csv/scalars/<tag>.csv: "step,value" lines
+
+
+def _csv_points(path: Path) -> Iterator[tuple[int, float]]:
+    """The ``step,value`` lines of one of TorchRL's CSV scalar files (a torn last line is
+    skipped: the run may have been killed while writing it)."""
+    for line in path.read_text().splitlines():
+        step, _, value = line.partition(",")
+        try:
+            yield int(float(step)), float(value)
+        except ValueError:
+            continue
+
+
 def read_scalars(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Every scalar curve of a run as ``tag → (frames, values)``."""
-    curves: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
-    for events in sorted(run_dir.rglob("events.out.tfevents.*")):
+    """Every scalar curve of a run as ``tag → (frames, values)``, from its TensorBoard
+    event files and its CSV files alike; at a step logged more than once (a run resumed
+    in its own directory), the last value logged."""
+    curves: dict[str, dict[int, float]] = defaultdict(dict)
+    for events in sorted(run_dir.rglob("events.out.tfevents.*")):  # by time of creation
         accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
         accumulator.Reload()
         for tag in accumulator.Tags()["scalars"]:
             for event in accumulator.Scalars(tag):
-                curves[tag][0].append(event.step)
-                curves[tag][1].append(event.value)
-    result = {}
-    for tag, (steps, values) in curves.items():
-        order = np.argsort(steps, kind="stable")
-        result[tag] = (np.asarray(steps)[order], np.asarray(values)[order])
-    return result
+                curves[tag][event.step] = event.value
+    csv_dir = run_dir.joinpath(*CSV_SCALARS)
+    for path in sorted(csv_dir.rglob("*.csv")) if csv_dir.is_dir() else ():
+        tag = path.relative_to(csv_dir).with_suffix("").as_posix()
+        for step, value in _csv_points(path):
+            curves[tag][step] = value
+    return {
+        tag: (np.asarray(sorted(points)), np.asarray([points[s] for s in sorted(points)]))
+        for tag, points in curves.items()
+    }
+
+
+def has_logs(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds TensorBoard or CSV curves."""
+    return (run_dir / "tensorboard").is_dir() or run_dir.joinpath(*CSV_SCALARS).is_dir()
 
 
 def describe(overrides: list[str]) -> tuple[set[str], int | None]:
@@ -67,7 +95,7 @@ def describe(overrides: list[str]) -> tuple[set[str], int | None]:
 
 
 def find_runs(*sweep_dirs: Path) -> list[Run]:
-    """Runs under the ``sweep_dirs`` that have TensorBoard logs, each run once.
+    """Runs under the ``sweep_dirs`` that have TensorBoard or CSV logs, each run once.
 
     A run's setting is named by the overrides in which it differs from the other
     runs found (those shared by every run say nothing about the setting).
@@ -80,7 +108,7 @@ def find_runs(*sweep_dirs: Path) -> list[Run]:
     found = [
         (run_dir, *describe(yaml.safe_load(overrides_file.read_text()) or []))
         for run_dir, overrides_file in run_dirs.items()
-        if (run_dir / "tensorboard").is_dir()
+        if has_logs(run_dir)
     ]
     if not found:
         return []
@@ -145,7 +173,7 @@ def main(argv: list[str] | None = None) -> str:
     sweeps = ", ".join(str(path) for path in args.sweep_dirs)
     runs = find_runs(*args.sweep_dirs)
     if not runs:
-        raise SystemExit(f"no runs with TensorBoard logs under {sweeps}")
+        raise SystemExit(f"no runs with TensorBoard or CSV logs under {sweeps}")
     out = args.out or args.sweep_dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     metrics = (*FINAL_METRICS, *team_rewards(runs))
