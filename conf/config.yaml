@@ -36,9 +36,12 @@ eval:
   episodes: 100              # evaluation episodes (run as that many parallel worlds)
 
 checkpoint:
-  interval_frames: 250_000   # save networks, optimisers, exploration state and counters
+  interval_frames: 250_000   # save networks, optimisers, exploration state, RNG states, counters
+  buffer: false              # also save the replay buffer: a resumed run then goes on exactly
+                             # as the uninterrupted one (the file holds all buffer.size frames)
 
-resume: null                 # path of a checkpoint to continue from
+resume: null                 # a checkpoint to continue from, or auto: the newest in
+                             # <run_dir>/checkpoints (a fresh start when there is none)
 progress_bar: true           # tqdm bar with the current reward
 run_dir: ${hydra:runtime.output_dir}  # logs, checkpoints and plots of this run
 

@@ -275,6 +275,7 @@ class EvalConfig:
 @dataclass
 class CheckpointConfig:
     interval_frames: int = positive()
+    buffer: bool = MISSING
 
 
 @dataclass

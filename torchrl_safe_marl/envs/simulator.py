@@ -9,6 +9,7 @@ collects what the scenario reports.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -94,6 +95,34 @@ class ParticleSimulator:
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
 
+    def get_state(self) -> dict[str, Any]:
+        """The random generator and the episodes in progress, as numpy arrays and numbers.
+
+        What :meth:`set_state` needs for these worlds to step on exactly as they would
+        have: the generator's state (``bit_generator.state``), each world's step count,
+        and every array and number the world and the scenario hold (positions,
+        velocities, a formation's target shape, the UAVs' last distances, …), and those
+        of the package's objects they hold. A scenario keeps its per-world state in
+        such attributes.
+        """
+        return {
+            "rng": self.rng.bit_generator.state,
+            "steps": self.steps.copy(),
+            "world": _fields(self.world),
+            "scenario": _fields(self.scenario),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from what :meth:`get_state` returned (of a simulator of the same config)."""
+        kind = state["rng"]["bit_generator"]
+        if type(self.rng.bit_generator).__name__ != kind:
+            self.rng = np.random.Generator(getattr(np.random, kind)())
+        self.rng.bit_generator.state = state["rng"]
+        self.steps[...] = state["steps"]
+        _load_fields(self.world, state["world"])
+        _load_fields(self.scenario, state["scenario"])
+        self.world.state_changed()
+
     def reset(self, env_ids: np.ndarray | None = None) -> None:
         """Start new episodes in the worlds ``env_ids`` (all when ``None``)."""
         env_ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
@@ -165,3 +194,46 @@ class ParticleSimulator:
                 constraints.value, jacobian, constraints.partner, constraints.force_jacobian
             )
         return constraints
+
+
+def _fields(obj: Any, seen: set[int] | None = None) -> dict[str, Any]:
+    """The arrays and numbers among ``obj``'s attributes, copied, and those of the
+    package's objects it holds (their attributes' dicts, recursively)."""
+    seen = set() if seen is None else seen
+    seen.add(id(obj))
+    fields: dict[str, Any] = {}
+    for name, value in getattr(obj, "__dict__", {}).items():
+        if isinstance(value, np.ndarray) and value.dtype != object:
+            fields[name] = value.copy()
+        elif isinstance(value, bool | int | float | np.number):
+            fields[name] = value.item() if isinstance(value, np.number) else value
+        elif (
+            type(value).__module__.startswith("torchrl_safe_marl.")
+            and hasattr(value, "__dict__")
+            and id(value) not in seen
+        ):
+            fields[name] = _fields(value, seen)
+    return fields
+
+
+def _load_fields(obj: Any, fields: dict[str, Any]) -> None:
+    """Set what :func:`_fields` returned back on ``obj`` (arrays in place where they fit,
+    so that views of them stay views)."""
+    for name, value in fields.items():
+        current = getattr(obj, name, None)
+        if isinstance(value, dict):
+            if current is not None:
+                _load_fields(current, value)
+        elif (
+            isinstance(value, np.ndarray)
+            and isinstance(current, np.ndarray)
+            and current.shape == value.shape
+            and current.dtype == value.dtype
+            and current.flags.writeable
+        ):
+            current[...] = value
+        elif isinstance(value, np.ndarray):
+            if not (isinstance(current, np.ndarray) and np.array_equal(current, value)):
+                setattr(obj, name, value.copy())
+        elif current != value:  # numbers (set only where they differ: frozen dataclasses)
+            setattr(obj, name, value)

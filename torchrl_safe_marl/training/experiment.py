@@ -16,32 +16,213 @@ samples; an on-policy algorithm takes one on the batch itself. Evaluation (the
 deterministic policy on ``eval.episodes`` worlds) and checkpoints come every
 ``eval.interval_frames`` and ``checkpoint.interval_frames`` frames, and once more at
 the end.
+
+A checkpoint (:mod:`~torchrl_safe_marl.training.checkpoint`, data only) holds what
+resuming needs to go on exactly as the run would have: besides the networks, optimisers
+and exploration state, the random-number states (torch, numpy, Python), the envs'
+generators and episodes in progress, the collector's current step, the evaluation
+schedule and, with ``checkpoint.buffer=true``, the replay buffer. ``resume=PATH``
+continues from a checkpoint, ``resume=auto`` from the run directory's newest one (or
+starts afresh when there is none). SIGINT and SIGTERM (and, under submitit, its
+preemption signal) end the round, write a checkpoint and raise :class:`Interrupted`.
+A run whose sizes do not fit in memory fails in one line naming them
+(:class:`~torchrl_safe_marl.training.config.ConfigError`), as does a run directory
+that cannot be written.
 """
 
 from __future__ import annotations
 
+import errno
+import os
+import signal
+import sys
+import tempfile
+import threading
 import time
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_safe_marl.algorithms import ALGORITHMS, Algorithm
 from torchrl_safe_marl.safety.pretrain import FitReport
 from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_safe_marl.training.config import validate
+from torchrl_safe_marl.training.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    newest_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    to_data,
+    to_numpy,
+)
+from torchrl_safe_marl.training.config import ConfigError, validate
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
-from torchrl_safe_marl.training.progress import PeriodicEvaluation, advance, progress_bar
+from torchrl_safe_marl.training.progress import PeriodicEvaluation, ProgressBar
 
 SPEC_BOUNDS = ("action_low", "action_high")  # state-dict keys that come from the env's spec
+
+
+# the messages of allocations that failed (torch's CPU and CUDA allocators, mmap)
+ALLOCATION_FAILURES = ("can't allocate memory", "out of memory", "cannot allocate memory")
+# the signal submitit has SLURM send before a time limit (its handler then requeues the job)
+SUBMITIT_SIGNAL = "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2")
+
+
+class Interrupted(Exception):
+    """A run stopped by a signal after finishing its round and writing a checkpoint.
+
+    Attributes:
+        signal_name (str): ``SIGINT``, ``SIGTERM``, ...
+        frames (int): the frames done.
+        checkpoint (Path): the checkpoint written, to resume from.
+    """
+
+    def __init__(self, signal_name: str, frames: int, checkpoint: Path) -> None:
+        self.signal_name, self.frames, self.checkpoint = signal_name, frames, checkpoint
+        super().__init__(
+            f"interrupted by {signal_name} after {frames:,} frames; checkpoint: {checkpoint}"
+        )
+
+
+@contextmanager
+def allocation_errors(what: str) -> Iterator[None]:
+    """Re-raise a failed allocation while doing ``what`` as a one-line :class:`ConfigError`.
+
+    ``what`` names the step and the config keys that size it (``"building the
+    evaluation env (eval.episodes=100, env.n_agents=50)"``).
+    """
+    try:
+        yield
+    except ConfigError:
+        raise
+    except (MemoryError, RuntimeError, OSError) as error:
+        message = " ".join(str(error).split())
+        if isinstance(error, MemoryError):
+            failed = True
+        elif isinstance(error, OSError):
+            failed = error.errno == errno.ENOMEM
+        else:
+            failed = any(phrase in message.lower() for phrase in ALLOCATION_FAILURES)
+        if not failed:
+            raise
+        raise ConfigError(
+            f"out of memory while {what}: {message[:300] or type(error).__name__}; "
+            "lower the sizes named"
+        ) from error
+
+
+class StopSignals:
+    """SIGINT and SIGTERM (and submitit's preemption signal, where submitit handles it)
+    ask a run to stop once its round is done; a second one stops it at once.
+
+    Installed only in the main thread (the only one that can set handlers).
+    """
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for name in ("SIGINT", "SIGTERM", SUBMITIT_SIGNAL):
+            signum = getattr(signal, name, None)
+            if signum is None or signum in self._previous:
+                continue
+            previous = signal.getsignal(signum)
+            if name == SUBMITIT_SIGNAL and not callable(previous):
+                continue  # not run by submitit: nothing to chain to
+            self._previous[signum] = previous
+            signal.signal(signum, self._note)
+
+    def _note(self, signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if self.received is not None:
+            self.restore()
+            raise KeyboardInterrupt(f"a second {name}: stopped without finishing the round")
+        self.received = signum
+        print(
+            f"\n{name}: finishing the round, then writing a checkpoint "
+            "(send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.received).name if self.received is not None else ""
+
+    def chain(self) -> None:
+        """Call the handler the received signal had before (submitit's, which requeues the
+        job and exits), if it was a Python function other than Python's own SIGINT one."""
+        previous = self._previous.get(self.received)
+        if callable(previous) and previous is not signal.default_int_handler:
+            self.restore()
+            previous(self.received, None)
+
+    def restore(self) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous.clear()
+
+
+@contextmanager
+def _signals_ignored(ignore: bool) -> Iterator[None]:
+    """SIGINT and SIGTERM ignored meanwhile: worker processes started then inherit it, and
+    leave the main process to finish the round and shut them down."""
+    if not ignore or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _sizes(node: DictConfig, prefix: str, *keys: str) -> str:
+    """``prefix.key=value`` for those of ``keys`` that ``node`` sets."""
+    return ", ".join(f"{prefix}.{key}={node[key]}" for key in keys if key in node)
+
+
+def writable_run_dir(run_dir: Path) -> Path:
+    """``run_dir``, created if missing; a :class:`ConfigError` naming ``run_dir`` if it
+    cannot be created or written."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=run_dir):
+            pass
+    except OSError as error:
+        reason = error.strerror or str(error)
+        what = "cannot be written" if run_dir.is_dir() else "cannot be created"
+        raise ConfigError(f"run_dir={run_dir} {what}: {reason}") from error
+    return run_dir
+
+
+def resume_path(cfg: DictConfig) -> Path | None:
+    """The checkpoint ``cfg.resume`` names: ``auto`` is the run directory's newest, if any."""
+    if not cfg.resume:
+        return None
+    if str(cfg.resume) == "auto":
+        found = newest_checkpoint(Path(cfg.run_dir) / "checkpoints")
+        print(
+            f"resume=auto: continuing from {found}"
+            if found
+            else f"resume=auto: no checkpoint in {Path(cfg.run_dir) / 'checkpoints'}, starting afresh"
+        )
+        return found
+    return Path(cfg.resume)
 
 
 class Callback:
@@ -79,6 +260,8 @@ class Experiment:
             sized from the env's specs before anything else is built.
         fit (FitReport | None): the learned constraint model's fit, when one was fitted.
         counters (dict): ``frames`` collected and gradient ``updates`` taken.
+        resumed_from (Path | None): the checkpoint the run continues from (``cfg.resume``;
+            for ``resume=auto``, the run directory's newest, or ``None`` when it has none).
     """
 
     def __init__(
@@ -95,10 +278,18 @@ class Experiment:
         np.random.seed(cfg.seed)
         self.cfg = cfg
         self.callbacks = list(callbacks)
-        self.run_dir = Path(cfg.run_dir)
+        self.run_dir = writable_run_dir(Path(cfg.run_dir)) if training else Path(cfg.run_dir)
+        resume = resume_path(cfg) if training else None
+        env = cfg.env
+        sizes = _sizes(
+            env, "env", "n_agents", "n_pursuers", "n_evaders", "n_obstacles", "max_steps"
+        )
         eval_seed = cfg.seed + 10_000 if eval_seed is None else eval_seed
-        self.eval_env = builders.build_env(cfg, seed=eval_seed, num_envs=cfg.eval.episodes)
-        self.env = builders.build_env(cfg, seed=cfg.seed) if training else self.eval_env
+        building_eval = f"building the evaluation env (eval.episodes={cfg.eval.episodes}, {sizes})"
+        with allocation_errors(building_eval):
+            self.eval_env = builders.build_env(cfg, seed=eval_seed, num_envs=cfg.eval.episodes)
+        with allocation_errors(f"building the env (env.num_envs={env.num_envs}, {sizes})"):
+            self.env = builders.build_env(cfg, seed=cfg.seed) if training else self.eval_env
         algorithm_class = ALGORITHMS[cfg.algo.name]
         self.buffer: TensorDictReplayBuffer | None = None
         if training and not algorithm_class.on_policy:
@@ -108,33 +299,47 @@ class Experiment:
         self.fit: FitReport | None = None
         safety = None
         if cfg.safety.enabled:
-            model, self.fit = builders.build_constraint_model(
-                cfg, self.env, fit=training and not cfg.resume
-            )
+            with allocation_errors("building the constraint model (safety.pretrain.*)"):
+                model, self.fit = builders.build_constraint_model(
+                    cfg, self.env, fit=training and resume is None
+                )
             if self.fit is not None:
-                self.run_dir.mkdir(parents=True, exist_ok=True)
                 model.save(self.run_dir / "constraint_model.pt")
             safety = builders.build_safety(cfg, self.env, model)
-        self.algorithm: Algorithm = algorithm_class(cfg, self.env, safety)
+        networks = (
+            _sizes(cfg.algo, "algo", "num_cells") + ", " + _sizes(cfg.critic, "critic", "num_cells")
+        )
+        with allocation_errors(f"building the networks ({networks})"):
+            self.algorithm: Algorithm = algorithm_class(cfg, self.env, safety)
         self.counters = {"frames": 0, "updates": 0}
-        if training and cfg.resume:
-            self.load_state_dict(load_checkpoint(cfg.resume))
         self._collector: BaseCollector | None = None
         self._batches: Iterator[TensorDictBase] | None = None
+        self._schedule: PeriodicEvaluation | None = None
+        self._resumed_schedule: dict[str, int] | None = None
+        self._resumed_run: dict[str, Any] | None = None  # applied once the collector exists
+        self.resumed_from = resume
+        if resume is not None:
+            self.load_state_dict(load_checkpoint(resume), path=resume)
 
     # ------------------------------------------------------------------ the parts
 
     @property
     def collector(self) -> BaseCollector:
-        """The collector of the frames still to collect, built on first use."""
+        """The collector of the frames still to collect, built on first use (and then
+        brought to the resumed checkpoint's step, when resuming)."""
         if self._collector is None:
-            self._collector = builders.build_collector(
-                self.cfg,
-                self.env,
-                self.algorithm.collection_policy,
-                self.counters["frames"],
-                random_warmup=self.algorithm.random_warmup,
-            )
+            # worker processes ignore SIGINT and SIGTERM: this process ends the round
+            with _signals_ignored(self.cfg.collector.kind != "sync"):
+                self._collector = builders.build_collector(
+                    self.cfg,
+                    self.env,
+                    self.algorithm.collection_policy,
+                    self.counters["frames"],
+                    random_warmup=self.algorithm.random_warmup,
+                )
+            if self._resumed_run is not None:
+                self._restore_run(self._resumed_run)
+                self._resumed_run = None
         return self._collector
 
     def collect(self) -> TensorDictBase:
@@ -192,17 +397,83 @@ class Experiment:
     # ------------------------------------------------------------- state and files
 
     def state_dict(self) -> dict[str, Any]:
-        """What a checkpoint holds: the algorithm's state, the counters, the config (YAML)."""
-        return {
+        """What a checkpoint holds, as data only.
+
+        The algorithm's state (networks, optimisers, exploration state), the counters,
+        the config (YAML) and, under ``"run"``, what an exact resume needs besides: the
+        random-number states, the envs' generators and episodes in progress
+        (:meth:`~torchrl_safe_marl.envs.simulator.ParticleSimulator.get_state`), the
+        collector's current step (the observations it acts on next, the noise state it
+        carries) and the evaluation schedule; with ``checkpoint.buffer=true``, the
+        replay buffer under ``"buffer"`` (TorchRL's ``state_dict``: its storage and
+        write cursor).
+        """
+        envs = {"eval": builders.base_env(self.eval_env).simulator.get_state()}
+        run: dict[str, Any] = {"rng": rng_state()}
+        if self._collector is not None and self.cfg.collector.kind == "sync":
+            envs["train"] = builders.base_env(self.env).simulator.get_state()
+            carrier = getattr(self._collector, "_carrier", None)  # TorchRL's current step
+            if carrier is not None:
+                run["carrier"] = carrier.to_dict()
+        run["envs"] = to_data(envs)
+        if self._schedule is not None:
+            run["schedule"] = self._schedule.state_dict()
+        state = {
             **self.algorithm.state_dict(),
             "counters": dict(self.counters),
             "config": OmegaConf.to_yaml(self.cfg, resolve=True),
+            "run": run,
         }
+        if self.buffer is not None and self.cfg.checkpoint.get("buffer", False):
+            state["buffer"] = self.buffer.state_dict()
+        return state
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Continue from a checkpoint's state (networks, optimisers, counters)."""
-        self.algorithm.load_state_dict(state)
+    def load_state_dict(self, state: dict[str, Any], path: Path | str | None = None) -> None:
+        """Continue from a checkpoint's state (networks, optimisers, counters, and what an
+        exact resume needs: see :meth:`state_dict`).
+
+        The random-number states, the envs' episodes and the collector's step are
+        restored once the collector is built (building it resets the envs).
+
+        Raises:
+            CheckpointError: naming ``path``, when the checkpoint's networks or buffer do
+                not fit this run's config.
+        """
+        where = f"{path}" if path is not None else "the checkpoint"
+        try:
+            self.algorithm.load_state_dict(state)
+            if "buffer" in state and self.buffer is not None:
+                self.buffer.load_state_dict(state["buffer"])
+        except (RuntimeError, KeyError, ValueError) as error:
+            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+            cause = next(
+                (line for line in lines if "size mismatch" in line), lines[0] if lines else ""
+            )
+            raise CheckpointError(
+                f"{where} does not fit this run's config ({self.cfg.algo.name}, "
+                f"{self.cfg.env.scenario}): {cause[:300] or type(error).__name__}"
+            ) from error
         self.counters.update(state["counters"])
+        run = state.get("run")
+        if run is not None:
+            self._resumed_schedule = run.get("schedule")
+            self._resumed_run = run
+            if self._collector is not None:
+                self._restore_run(run)
+                self._resumed_run = None
+
+    def _restore_run(self, run: dict[str, Any]) -> None:
+        """The random-number states, envs and collector step of a checkpoint's ``"run"``."""
+        envs = to_numpy(run.get("envs", {}))
+        if "eval" in envs:
+            builders.base_env(self.eval_env).simulator.set_state(envs["eval"])
+        if "train" in envs and self.cfg.collector.kind == "sync":
+            builders.base_env(self.env).simulator.set_state(envs["train"])
+            carrier = getattr(self._collector, "_carrier", None)
+            if carrier is not None and "carrier" in run:
+                saved = TensorDict(run["carrier"], batch_size=carrier.batch_size)
+                carrier.update(saved)
+        set_rng_state(run["rng"])
 
     def load_policy(self, state: dict[str, Any]) -> None:
         """Only the policy (actor, exploration state, constraint model) of a checkpoint.
@@ -222,16 +493,29 @@ class Experiment:
         self.counters.update(state["counters"])
 
     def checkpoint(self) -> Path:
-        """Save :meth:`state_dict` under ``<run_dir>/checkpoints``; its path."""
-        return save_checkpoint(
-            self.run_dir / "checkpoints", self.counters["frames"], self.state_dict()
-        )
+        """Save :meth:`state_dict` under ``<run_dir>/checkpoints``; its path.
+
+        Raises:
+            CheckpointError: one line naming the file and the cause, when it cannot be
+                written (the previous checkpoint stays intact).
+        """
+        with allocation_errors("writing a checkpoint (checkpoint.buffer, buffer.size)"):
+            state = self.state_dict()
+        return save_checkpoint(self.run_dir / "checkpoints", self.counters["frames"], state)
 
     # ----------------------------------------------------------------- the loop
 
     def run(self) -> dict[str, float]:
         """Train to ``collector.total_frames``, logging, evaluating and checkpointing; the
-        final evaluation metrics."""
+        final evaluation metrics.
+
+        Raises:
+            Interrupted: after SIGINT or SIGTERM (or submitit's preemption signal, whose
+                own handler then requeues the job), once the round is done and a
+                checkpoint is written.
+            ConfigError: one line, when an allocation fails (naming the sizes).
+            CheckpointError: one line, when a checkpoint cannot be written.
+        """
         cfg, group, teams = self.cfg, self.algorithm.agents.group, self.algorithm.agents.teams
         logger = build_logger(cfg, self.run_dir)
         if self.fit is not None:
@@ -243,41 +527,66 @@ class Experiment:
                 log_scalars(logger, "safety_fit", {f"mse_{k}": mse, f"r2_{k}": r2}, 0)
 
         def evaluate_and_report() -> dict[str, float]:
-            stats = self.evaluate()
+            with allocation_errors(
+                f"evaluating (eval.episodes={cfg.eval.episodes}, env.max_steps={cfg.env.max_steps})"
+            ):
+                stats = self.evaluate()
             for callback in self.callbacks:
                 callback.on_evaluation_end(self, stats)
             return stats
 
-        schedule = PeriodicEvaluation(
-            cfg, self.counters["frames"], evaluate_and_report, self.checkpoint, logger
+        schedule = self._schedule = PeriodicEvaluation(
+            cfg,
+            self.counters["frames"],
+            evaluate_and_report,
+            self.checkpoint,
+            logger,
+            state=self._resumed_schedule,
         )
-        progress = progress_bar(cfg, self.counters["frames"])
+        progress = ProgressBar(cfg, self.counters["frames"])
+        training = (
+            f"training (collector.frames_per_batch={cfg.collector.frames_per_batch}, "
+            + (f"buffer.batch_size={cfg.buffer.batch_size}, " if self.buffer is not None else "")
+            + f"env.num_envs={cfg.env.num_envs})"
+        )
+        stop = StopSignals()
+        # this process's frames and time only: a resumed run's rate is its own
         frames_at_start, start = self.counters["frames"], time.perf_counter()
         try:
-            for batch in self.collector:
-                train_stats = self.train_round(batch)
-                episodes = {
-                    **mean_of(completed_episodes(batch, group, teams)),
-                    **safety_stats(batch, group),
-                }
-                stats = {
-                    **episodes,
-                    **train_stats,
-                    **self.algorithm.round_stats(batch),
-                    "frames_per_s": (self.counters["frames"] - frames_at_start)
-                    / (time.perf_counter() - start),
-                    "updates": self.counters["updates"],
-                }
-                log_scalars(logger, "train", stats, self.counters["frames"])
-                for callback in self.callbacks:
-                    callback.on_round_end(self, batch, stats)
-                advance(
-                    progress, batch.numel(), episodes, schedule.after_round(self.counters["frames"])
-                )
+            with allocation_errors(training):
+                collector = self.collector
+                stop.install()
+                for batch in collector:
+                    train_stats = self.train_round(batch)
+                    episodes = {
+                        **mean_of(completed_episodes(batch, group, teams)),
+                        **safety_stats(batch, group),
+                    }
+                    stats = {
+                        **episodes,
+                        **train_stats,
+                        **self.algorithm.round_stats(batch),
+                        "frames_per_s": (self.counters["frames"] - frames_at_start)
+                        / (time.perf_counter() - start),
+                        "updates": self.counters["updates"],
+                    }
+                    log_scalars(logger, "train", stats, self.counters["frames"])
+                    for callback in self.callbacks:
+                        callback.on_round_end(self, batch, stats)
+                    evaluation = schedule.after_round(self.counters["frames"])
+                    progress.advance(batch.numel(), episodes, evaluation)
+                    frames = self.counters["frames"]
+                    if stop.received is not None and frames < cfg.collector.total_frames:
+                        path = schedule.checkpoint_at(frames)
+                        progress.close()
+                        stop.chain()  # submitit's handler requeues the job and exits
+                        raise Interrupted(stop.name, frames, path)
+            stop.restore()
+            return schedule.finish(self.counters["frames"])
         finally:
+            stop.restore()
             progress.close()
             self.close()
-        return schedule.finish(self.counters["frames"])
 
     def close(self) -> None:
         """Shut the collector (and its worker processes) down."""
