@@ -99,9 +99,11 @@ def pairwise_distances(agent_pos: np.ndarray, entity_pos: np.ndarray) -> np.ndar
 
 
 def without_self(square: np.ndarray) -> np.ndarray:
-    """Drop the diagonal of agent-to-agent values: ``[B, N, N]`` → ``[B, N, N−1]``.
+    """Drop the diagonal of agent-to-agent values: ``[B, N, N, *F]`` → ``[B, N, N−1, *F]``.
 
-    Row ``i`` keeps the other agents in agent order (:func:`.base.other_agents`).
+    Row ``i`` keeps the other agents in agent order (:func:`.base.other_agents`): the
+    same as indexing with ``other_agents(N)``, by reshapes (one copy of the result)
+    instead of a gather.
 
     Examples:
         >>> without_self(np.arange(9).reshape(1, 3, 3))
@@ -109,11 +111,11 @@ def without_self(square: np.ndarray) -> np.ndarray:
                 [3, 5],
                 [6, 7]]])
     """
-    num_envs, n_agents = square.shape[:2]
-    flat = square.reshape(num_envs, n_agents * n_agents)[:, 1:]  # starts after (0, 0)
+    num_envs, n_agents, _, *features = square.shape
+    flat = square.reshape(num_envs, n_agents * n_agents, *features)[:, 1:]  # after (0, 0)
     # rows of N + 1 each begin just after a diagonal entry and end on the next one
-    rows = flat.reshape(num_envs, n_agents - 1, n_agents + 1)[:, :, :-1]
-    return rows.reshape(num_envs, n_agents, n_agents - 1)
+    rows = flat.reshape(num_envs, n_agents - 1, n_agents + 1, *features)[:, :, :-1]
+    return rows.reshape(num_envs, n_agents, n_agents - 1, *features)
 
 
 ARGMIN_ROUNDS_MAX_K = 8  # up to this many neighbours, k argmin passes beat a full sort

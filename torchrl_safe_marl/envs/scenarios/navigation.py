@@ -175,7 +175,7 @@ class Navigation(NeighbourConstraints):
         local = self.local_observation
         if local.is_full:
             landmark_rel = landmarks[:, None, :, :] - pos[:, :, None, :]  # [B, N, L, D]
-            other_rel = pos[:, self._others, :] - pos[:, :, None, :]  # [B, N, N-1, D]
+            other_rel = without_self(pos[:, None, :, :] - pos[:, :, None, :])  # [B, N, N-1, D]
             n_comm = self.n_agents - 1  # communication slots, aligned with the agent slots
         else:
             landmark_slots = local.landmark_slots(self.landmark_distances(world))
@@ -191,7 +191,8 @@ class Navigation(NeighbourConstraints):
         ]
         if self.include_comm:
             parts.append(np.zeros((num_envs, self.n_agents, 2 * n_comm)))
-        return np.concatenate(parts, axis=-1)
+        # float32, the env's dtype: one pass fewer than concatenating and converting
+        return np.concatenate(parts, axis=-1, dtype=np.float32)
 
     def reward(self, world: World) -> np.ndarray:
         global_reward = -self.coverage_distance(world)  # [B]

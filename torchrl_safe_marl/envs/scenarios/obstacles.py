@@ -154,7 +154,7 @@ class Obstacles(ObstacleField, Navigation):
             slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
             obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
         obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
-        return np.concatenate([super().observation(world), obstacle_rel], axis=-1)
+        return np.concatenate([super().observation(world), obstacle_rel], axis=-1, dtype=np.float32)
 
     def reward(self, world: World) -> np.ndarray:
         penalty = self.obstacle_penalty * self.obstacle_collisions(world)  # [B, N]
