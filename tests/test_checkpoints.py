@@ -274,15 +274,17 @@ def _assert_same_curve(curve, expected, frames) -> None:
     assert [r for _, r in curve] == pytest.approx([r for _, r in expected], rel=1e-6, abs=1e-6)
 
 
+@pytest.mark.parametrize("storage", ["memory", "memmap"])
 def test_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_run(
-    uninterrupted, tmp_path
+    storage, uninterrupted, tmp_path
 ) -> None:
+    overrides = [*EXACT, f"buffer.storage={storage}"]  # memmap: refilled in its scratch_dir
     # the kill ends the process: only the checkpoint file at 300 frames survives it
     with pytest.raises(Killed):
-        Experiment(compose_config(EXACT, tmp_path / "killed"), [KillAt(400)]).run()
+        Experiment(compose_config(overrides, tmp_path / "killed"), [KillAt(400)]).run()
     curve = Curve()
     resume = f"resume={tmp_path / 'killed' / 'checkpoints' / 'checkpoint_000000300.pt'}"
-    Experiment(compose_config([*EXACT, resume], tmp_path / "resumed"), [curve]).run()
+    Experiment(compose_config([*overrides, resume], tmp_path / "resumed"), [curve]).run()
     _assert_same_curve(curve.points, uninterrupted[3:], [400, 500, 600])
 
 

@@ -163,10 +163,15 @@ class StopSignals:
         return signal.Signals(self.received).name if self.received is not None else ""
 
     def chain(self) -> None:
-        """Call the handler the received signal had before (submitit's, which requeues the
-        job and exits), if it was a Python function other than Python's own SIGINT one."""
+        """For submitit's signal, call submitit's handler (it requeues the job and exits).
+
+        The handlers SIGINT and SIGTERM had before are not called: Python's raises
+        ``KeyboardInterrupt``, submitit's only logs, and TorchRL's (a memmap storage's)
+        removes the storage's files and kills the process, which the files' ``atexit``
+        cleanup does too once the run has exited in its own way.
+        """
         previous = self._previous.get(self.received)
-        if callable(previous) and previous is not signal.default_int_handler:
+        if self.name == SUBMITIT_SIGNAL and callable(previous):
             self.restore()
             previous(self.received, None)
 
@@ -443,7 +448,7 @@ class Experiment:
         try:
             self.algorithm.load_state_dict(state)
             if "buffer" in state and self.buffer is not None:
-                self.buffer.load_state_dict(state["buffer"])
+                self._load_buffer(state["buffer"])
         except (RuntimeError, KeyError, ValueError) as error:
             lines = [line.strip() for line in str(error).splitlines() if line.strip()]
             cause = next(
@@ -462,6 +467,16 @@ class Experiment:
                 self._restore_run(run)
                 self._resumed_run = None
 
+    def _load_buffer(self, saved: dict[str, Any]) -> None:
+        """The replay buffer of a checkpoint, in a storage allocated where ``buffer.storage``
+        says (on ``device``, or in ``buffer.scratch_dir``'s files) before it is filled."""
+        storage = self.buffer.storage
+        content = saved.get("_storage", {}).get("_storage")
+        if not storage.initialized and isinstance(content, dict) and content:
+            frames = TensorDict().load_state_dict(content, strict=False)
+            storage._init(frames[0])  # what a first extend allocates (a failure: one line)
+        self.buffer.load_state_dict(saved)
+
     def _restore_run(self, run: dict[str, Any]) -> None:
         """The random-number states, envs and collector step of a checkpoint's ``"run"``."""
         envs = to_numpy(run.get("envs", {}))
@@ -471,7 +486,9 @@ class Experiment:
             builders.base_env(self.env).simulator.set_state(envs["train"])
             carrier = getattr(self._collector, "_carrier", None)
             if carrier is not None and "carrier" in run:
-                saved = TensorDict(run["carrier"], batch_size=carrier.batch_size)
+                saved = TensorDict(
+                    run["carrier"], batch_size=carrier.batch_size, device=carrier.device
+                )
                 carrier.update(saved)
         set_rng_state(run["rng"])
 
