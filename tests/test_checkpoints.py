@@ -281,10 +281,15 @@ def test_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_run(
     overrides = [*EXACT, f"buffer.storage={storage}"]  # memmap: refilled in its scratch_dir
     # the kill ends the process: only the checkpoint file at 300 frames survives it
     with pytest.raises(Killed):
-        Experiment(compose_config(overrides, tmp_path / "killed"), [KillAt(400)]).run()
-    curve = Curve()
-    resume = f"resume={tmp_path / 'killed' / 'checkpoints' / 'checkpoint_000000300.pt'}"
-    Experiment(compose_config([*overrides, resume], tmp_path / "resumed"), [curve]).run()
+        Experiment(compose_config(overrides, tmp_path), [KillAt(400)]).run()
+    if storage == "memmap":  # the storage's files, which a SIGKILL leaves behind
+        (tmp_path / "buffer").mkdir(exist_ok=True)
+        (tmp_path / "buffer" / "meta.json").write_text("{}")
+        (tmp_path / "buffer" / "index.memmap").write_bytes(b"\0" * 8)
+    curve = Curve()  # as a requeued job resumes: in the same directory
+    resumed = Experiment(compose_config([*overrides, "resume=auto"], tmp_path), [curve])
+    assert resumed.resumed_from == tmp_path / "checkpoints" / "checkpoint_000000300.pt"
+    resumed.run()
     _assert_same_curve(curve.points, uninterrupted[3:], [400, 500, 600])
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -215,6 +216,22 @@ def writable_run_dir(run_dir: Path) -> Path:
     return run_dir
 
 
+def clear_stale_memmap(scratch_dir: Path) -> None:
+    """Remove a killed run's memmap replay storage from ``scratch_dir`` before resuming.
+
+    A run killed with SIGKILL leaves its storage's files (``*.memmap`` and ``meta.json``,
+    which TorchRL removes at a normal exit); the run that resumes it in the same
+    directory needs the directory empty. A directory that holds any other file is left
+    alone (the storage then refuses it, naming ``buffer.scratch_dir``).
+    """
+    if not scratch_dir.is_dir():
+        return
+    files = [path for path in scratch_dir.rglob("*") if not path.is_dir()]
+    if files and all(path.suffix == ".memmap" or path.name == "meta.json" for path in files):
+        print(f"removing the replay storage files a killed run left in {scratch_dir}")
+        shutil.rmtree(scratch_dir)
+
+
 def resume_path(cfg: DictConfig) -> Path | None:
     """The checkpoint ``cfg.resume`` names: ``auto`` is the run directory's newest, if any."""
     if not cfg.resume:
@@ -297,6 +314,8 @@ class Experiment:
             self.env = builders.build_env(cfg, seed=cfg.seed) if training else self.eval_env
         algorithm_class = ALGORITHMS[cfg.algo.name]
         self.buffer: TensorDictReplayBuffer | None = None
+        if resume is not None and cfg.buffer.get("storage") == "memmap":
+            clear_stale_memmap(Path(cfg.buffer.scratch_dir))
         if training and not algorithm_class.on_policy:
             # sized before anything else is built: a buffer.size that cannot fit fails here
             keys = algorithm_class.replay_keys(builders.agents_of(self.env))
