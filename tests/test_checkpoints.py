@@ -216,7 +216,7 @@ def test_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch) -> None:
 
 def test_run_dir_that_cannot_be_created_or_written_is_one_line(tmp_path, monkeypatch) -> None:
     (tmp_path / "file").write_text("")
-    with pytest.raises(ConfigError, match=r"run_dir=.*file/run cannot be created: Not a directory"):
+    with pytest.raises(ConfigError, match=r"run_dir=.*file/run cannot be created: .*file is not a"):
         train(compose_config(["progress_bar=false"], tmp_path / "file" / "run"))
 
     def refuse(*args, **kwargs):
@@ -224,7 +224,12 @@ def test_run_dir_that_cannot_be_created_or_written_is_one_line(tmp_path, monkeyp
 
     monkeypatch.setattr("tempfile.TemporaryFile", refuse)
     with pytest.raises(ConfigError, match=r"run_dir=.* cannot be written: Permission denied$"):
-        train(compose_config(["progress_bar=false"], tmp_path / "run"))
+        train(compose_config(["progress_bar=false"], tmp_path))
+    with pytest.raises(
+        ConfigError, match=r"run_dir=.*/new/run cannot be created: Permission denied$"
+    ):
+        train(compose_config(["progress_bar=false"], tmp_path / "new" / "run"))
+    assert not (tmp_path / "new").exists()
 
 
 @pytest.mark.parametrize(

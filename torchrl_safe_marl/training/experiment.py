@@ -203,15 +203,24 @@ def _sizes(node: DictConfig, prefix: str, *keys: str) -> str:
 
 
 def writable_run_dir(run_dir: Path) -> Path:
-    """``run_dir``, created if missing; a :class:`ConfigError` naming ``run_dir`` if it
-    cannot be created or written."""
+    """``run_dir``, checked: a :class:`ConfigError` naming ``run_dir`` if it is not a
+    directory that can be written or, where it does not exist yet, cannot be created.
+
+    Nothing is created here (a run that writes nothing leaves no directory); a
+    temporary file without a name tests that the directory, or the nearest existing
+    one above it, can be written.
+    """
+    existing = run_dir
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    what = "cannot be written" if existing == run_dir else "cannot be created"
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=run_dir):
+        if not existing.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, f"{existing} is not a directory")
+        with tempfile.TemporaryFile(dir=existing):
             pass
     except OSError as error:
         reason = error.strerror or str(error)
-        what = "cannot be written" if run_dir.is_dir() else "cannot be created"
         raise ConfigError(f"run_dir={run_dir} {what}: {reason}") from error
     return run_dir
 
@@ -328,6 +337,7 @@ class Experiment:
                     cfg, self.env, fit=training and resume is None
                 )
             if self.fit is not None:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
                 model.save(self.run_dir / "constraint_model.pt")
             safety = builders.build_safety(cfg, self.env, model)
         networks = (
