@@ -279,18 +279,33 @@ def _assert_same_curve(curve, expected, frames) -> None:
     assert [r for _, r in curve] == pytest.approx([r for _, r in expected], rel=1e-6, abs=1e-6)
 
 
-@pytest.mark.parametrize("storage", ["memory", "memmap"])
-def test_killed_after_a_checkpoint_and_resumed_equals_the_uninterrupted_run(
-    storage, uninterrupted, tmp_path
+def test_sigkilled_run_resumed_from_its_checkpoint_equals_the_uninterrupted_run(
+    uninterrupted, tmp_path
 ) -> None:
-    overrides = [*EXACT, f"buffer.storage={storage}"]  # memmap: refilled in its scratch_dir
-    # the kill ends the process: only the checkpoint file at 300 frames survives it
-    with pytest.raises(Killed):
+    endless = [o for o in EXACT if not o.startswith("collector.total_frames")]
+    command = [sys.executable, "-m", "torchrl_safe_marl.train", *endless, "torch_threads=1"]
+    command += ["collector.total_frames=100_000_000", f"hydra.run.dir={tmp_path}"]
+    process = subprocess.Popen(command, cwd=CONF.parent, stdout=subprocess.DEVNULL)
+    written = tmp_path / "checkpoints" / "checkpoint_000000300.pt"
+    deadline = time.monotonic() + 120
+    while not written.is_file() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    process.kill()  # SIGKILL: nothing but the files written survives
+    process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL
+    curve = Curve()
+    resume = f"resume={written}"
+    Experiment(compose_config([*EXACT, resume], tmp_path / "resumed"), [curve]).run()
+    _assert_same_curve(curve.points, uninterrupted[3:], [400, 500, 600])
+
+
+def test_memmap_buffer_resumes_exactly_in_the_killed_runs_directory(uninterrupted, tmp_path):
+    overrides = [*EXACT, "buffer.storage=memmap"]  # refilled in its buffer.scratch_dir
+    with pytest.raises(Killed):  # stands for SIGKILL: only the checkpoint at 300 survives
         Experiment(compose_config(overrides, tmp_path), [KillAt(400)]).run()
-    if storage == "memmap":  # the storage's files, which a SIGKILL leaves behind
-        (tmp_path / "buffer").mkdir(exist_ok=True)
-        (tmp_path / "buffer" / "meta.json").write_text("{}")
-        (tmp_path / "buffer" / "index.memmap").write_bytes(b"\0" * 8)
+    (tmp_path / "buffer").mkdir(exist_ok=True)  # the storage's files a SIGKILL leaves behind
+    (tmp_path / "buffer" / "meta.json").write_text("{}")
+    (tmp_path / "buffer" / "index.memmap").write_bytes(b"\0" * 8)
     curve = Curve()  # as a requeued job resumes: in the same directory
     resumed = Experiment(compose_config([*overrides, "resume=auto"], tmp_path), [curve])
     assert resumed.resumed_from == tmp_path / "checkpoints" / "checkpoint_000000300.pt"
