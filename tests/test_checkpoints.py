@@ -29,7 +29,7 @@ from torchrl_safe_marl.training.checkpoint import (
     save_checkpoint,
 )
 from torchrl_safe_marl.training.config import ConfigError
-from torchrl_safe_marl.training.experiment import Callback, Experiment, Interrupted
+from torchrl_safe_marl.training.experiment import Callback, Experiment, Interrupted, StopSignals
 from torchrl_safe_marl.training.progress import ProgressBar
 
 # evaluations every round, checkpoints every three, the replay buffer in them
@@ -418,3 +418,18 @@ def test_report_reads_a_csv_sweep(tmp_path) -> None:
     mean, std = np.mean([final_0, -7.0]), np.std([final_0, -7.0])
     assert f"| default | 2 | {mean:.2f} ± {std:.2f} |" in table
     assert (tmp_path / "eval_episode_reward.png").is_file()
+
+
+def test_a_signal_delivered_twice_at_once_is_one_request_and_a_later_one_stops_at_once():
+    stop = StopSignals()
+    stop.install()
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)  # the same request, forwarded by a wrapper
+        assert stop.name == "SIGTERM"
+        time.sleep(StopSignals.REPEAT_AFTER_S + 0.1)
+        with pytest.raises(KeyboardInterrupt, match="a second SIGTERM"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)  # the handler runs between bytecodes
+    finally:
+        stop.restore()

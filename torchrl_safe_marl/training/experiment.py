@@ -124,13 +124,19 @@ def allocation_errors(what: str) -> Iterator[None]:
 
 class StopSignals:
     """SIGINT and SIGTERM (and submitit's preemption signal, where submitit handles it)
-    ask a run to stop once its round is done; a second one stops it at once.
+    ask a run to stop once its round is done; a second one, sent at least
+    :data:`REPEAT_AFTER_S` later, stops it at once. A copy of the first that arrives
+    sooner (a wrapper such as ``timeout`` forwarding the scheduler's signal to a job
+    step that got it too) is not a second request.
 
     Installed only in the main thread (the only one that can set handlers).
     """
 
+    REPEAT_AFTER_S = 1.0
+
     def __init__(self) -> None:
         self.received: int | None = None
+        self._received_at = 0.0
         self._previous: dict[int, Any] = {}
 
     def install(self) -> None:
@@ -149,9 +155,11 @@ class StopSignals:
     def _note(self, signum: int, frame: Any) -> None:
         name = signal.Signals(signum).name
         if self.received is not None:
+            if time.monotonic() - self._received_at < self.REPEAT_AFTER_S:
+                return  # the same request, delivered twice
             self.restore()
             raise KeyboardInterrupt(f"a second {name}: stopped without finishing the round")
-        self.received = signum
+        self.received, self._received_at = signum, time.monotonic()
         print(
             f"\n{name}: finishing the round, then writing a checkpoint "
             "(send it again to stop at once)",
