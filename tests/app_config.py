@@ -10,6 +10,19 @@ from omegaconf import DictConfig, open_dict
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
+# A training run of a few seconds: 100-frame rounds of 4 worlds, a small buffer and
+# minibatch, 4 evaluation episodes; each test adds its frames and intervals.
+TINY_RUN = [
+    "collector.frames_per_batch=100",
+    "collector.init_random_frames=200",
+    "env.num_envs=4",
+    "buffer.batch_size=32",
+    "buffer.size=1000",
+    "train.updates_per_batch=2",
+    "eval.episodes=4",
+    "progress_bar=false",
+]
+
 
 def compose_config(overrides: Sequence[str] = (), run_dir: Path | str | None = None) -> DictConfig:
     """``conf/config.yaml`` with ``overrides``, and ``run_dir`` set as a Hydra run sets it.

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from app_config import CONF, compose_config
+from app_config import CONF, TINY_RUN, compose_config
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl import train as train_app
@@ -34,18 +34,11 @@ from torchrl_safe_marl.training.progress import ProgressBar
 
 # evaluations every round, checkpoints every three, the replay buffer in them
 EXACT = [
+    *TINY_RUN,
     "collector.total_frames=600",
-    "collector.frames_per_batch=100",
-    "collector.init_random_frames=200",
-    "env.num_envs=4",
-    "buffer.batch_size=32",
-    "buffer.size=1000",
-    "train.updates_per_batch=2",
     "eval.interval_frames=100",
-    "eval.episodes=4",
     "checkpoint.interval_frames=300",
     "checkpoint.buffer=true",
-    "progress_bar=false",
     "logger=none",
 ]
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from app_config import CONF, compose_config
+from app_config import CONF, TINY_RUN, compose_config
 from torch.utils.tensorboard import SummaryWriter
 
 from torchrl_safe_marl import evaluate, report
@@ -20,17 +20,10 @@ from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 
 TINY = [
+    *TINY_RUN,
     "collector.total_frames=400",
-    "collector.frames_per_batch=100",
-    "collector.init_random_frames=200",
-    "env.num_envs=4",
-    "buffer.batch_size=32",
-    "buffer.size=1000",
-    "train.updates_per_batch=2",
     "eval.interval_frames=200",
-    "eval.episodes=4",
     "checkpoint.interval_frames=200",
-    "progress_bar=false",
 ]
 
 
