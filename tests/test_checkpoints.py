@@ -29,7 +29,8 @@ from torchrl_safe_marl.training.checkpoint import (
     save_checkpoint,
 )
 from torchrl_safe_marl.training.config import ConfigError
-from torchrl_safe_marl.training.experiment import Callback, Experiment, Interrupted, StopSignals
+from torchrl_safe_marl.training.experiment import Callback, Experiment
+from torchrl_safe_marl.training.interruption import Interrupted, StopSignals
 from torchrl_safe_marl.training.progress import ProgressBar
 
 # evaluations every round, checkpoints every three, the replay buffer in them

@@ -24,7 +24,8 @@ from omegaconf import DictConfig
 from torchrl_safe_marl.config_dir import CONFIG_PATH
 from torchrl_safe_marl.training.checkpoint import CheckpointError
 from torchrl_safe_marl.training.config import ConfigError
-from torchrl_safe_marl.training.experiment import Experiment, Interrupted
+from torchrl_safe_marl.training.experiment import Experiment
+from torchrl_safe_marl.training.interruption import Interrupted
 
 # overrides the resume command sets itself
 RESUME_KEYS = ("resume", "hydra.run.dir", "run_dir")

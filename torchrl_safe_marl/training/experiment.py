@@ -32,16 +32,8 @@ that cannot be written.
 
 from __future__ import annotations
 
-import errno
-import os
-import shutil
-import signal
-import sys
-import tempfile
-import threading
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -58,210 +50,30 @@ from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
-    newest_checkpoint,
     rng_state,
     save_checkpoint,
     set_rng_state,
     to_data,
     to_numpy,
 )
-from torchrl_safe_marl.training.config import ConfigError, validate
+from torchrl_safe_marl.training.config import validate
+from torchrl_safe_marl.training.interruption import Interrupted, StopSignals, signals_ignored
 from torchrl_safe_marl.training.loggers import build_logger, log_scalars
 from torchrl_safe_marl.training.metrics import completed_episodes, evaluate, mean_of, safety_stats
 from torchrl_safe_marl.training.progress import PeriodicEvaluation, ProgressBar
+from torchrl_safe_marl.training.run_files import (
+    allocation_errors,
+    clear_stale_memmap,
+    resume_path,
+    writable_run_dir,
+)
 
 SPEC_BOUNDS = ("action_low", "action_high")  # state-dict keys that come from the env's spec
-
-
-# the messages of allocations that failed (torch's CPU and CUDA allocators, mmap)
-ALLOCATION_FAILURES = ("can't allocate memory", "out of memory", "cannot allocate memory")
-# the signal submitit has SLURM send before a time limit (its handler then requeues the job)
-SUBMITIT_SIGNAL = "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2")
-
-
-class Interrupted(Exception):
-    """A run stopped by a signal after finishing its round and writing a checkpoint.
-
-    Attributes:
-        signal_name (str): ``SIGINT``, ``SIGTERM``, ...
-        frames (int): the frames done.
-        checkpoint (Path): the checkpoint written, to resume from.
-    """
-
-    def __init__(self, signal_name: str, frames: int, checkpoint: Path) -> None:
-        self.signal_name, self.frames, self.checkpoint = signal_name, frames, checkpoint
-        super().__init__(
-            f"interrupted by {signal_name} after {frames:,} frames; checkpoint: {checkpoint}"
-        )
-
-
-@contextmanager
-def allocation_errors(what: str) -> Iterator[None]:
-    """Re-raise a failed allocation while doing ``what`` as a one-line :class:`ConfigError`.
-
-    ``what`` names the step and the config keys that size it (``"building the
-    evaluation env (eval.episodes=100, env.n_agents=50)"``).
-    """
-    try:
-        yield
-    except ConfigError:
-        raise
-    except (MemoryError, RuntimeError, OSError) as error:
-        message = " ".join(str(error).split())
-        if isinstance(error, MemoryError):
-            failed = True
-        elif isinstance(error, OSError):
-            failed = error.errno == errno.ENOMEM
-        else:
-            failed = any(phrase in message.lower() for phrase in ALLOCATION_FAILURES)
-        if not failed:
-            raise
-        raise ConfigError(
-            f"out of memory while {what}: {message[:300] or type(error).__name__}; "
-            "lower the sizes named"
-        ) from error
-
-
-class StopSignals:
-    """SIGINT and SIGTERM (and submitit's preemption signal, where submitit handles it)
-    ask a run to stop once its round is done; a second one, sent at least
-    :data:`REPEAT_AFTER_S` later, stops it at once. A copy of the first that arrives
-    sooner (a wrapper such as ``timeout`` forwarding the scheduler's signal to a job
-    step that got it too) is not a second request.
-
-    Installed only in the main thread (the only one that can set handlers).
-    """
-
-    REPEAT_AFTER_S = 1.0
-
-    def __init__(self) -> None:
-        self.received: int | None = None
-        self._received_at = 0.0
-        self._previous: dict[int, Any] = {}
-
-    def install(self) -> None:
-        if threading.current_thread() is not threading.main_thread():
-            return
-        for name in ("SIGINT", "SIGTERM", SUBMITIT_SIGNAL):
-            signum = getattr(signal, name, None)
-            if signum is None or signum in self._previous:
-                continue
-            previous = signal.getsignal(signum)
-            if name == SUBMITIT_SIGNAL and not callable(previous):
-                continue  # not run by submitit: nothing to chain to
-            self._previous[signum] = previous
-            signal.signal(signum, self._note)
-
-    def _note(self, signum: int, frame: Any) -> None:
-        name = signal.Signals(signum).name
-        if self.received is not None:
-            if time.monotonic() - self._received_at < self.REPEAT_AFTER_S:
-                return  # the same request, delivered twice
-            self.restore()
-            raise KeyboardInterrupt(f"a second {name}: stopped without finishing the round")
-        self.received, self._received_at = signum, time.monotonic()
-        print(
-            f"\n{name}: finishing the round, then writing a checkpoint "
-            "(send it again to stop at once)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    @property
-    def name(self) -> str:
-        return signal.Signals(self.received).name if self.received is not None else ""
-
-    def chain(self) -> None:
-        """For submitit's signal, call submitit's handler (it requeues the job and exits).
-
-        The handlers SIGINT and SIGTERM had before are not called: Python's raises
-        ``KeyboardInterrupt``, submitit's only logs, and TorchRL's (a memmap storage's)
-        removes the storage's files and kills the process, which the files' ``atexit``
-        cleanup does too once the run has exited in its own way.
-        """
-        previous = self._previous.get(self.received)
-        if self.name == SUBMITIT_SIGNAL and callable(previous):
-            self.restore()
-            previous(self.received, None)
-
-    def restore(self) -> None:
-        for signum, previous in self._previous.items():
-            signal.signal(signum, previous)
-        self._previous.clear()
-
-
-@contextmanager
-def _signals_ignored(ignore: bool) -> Iterator[None]:
-    """SIGINT and SIGTERM ignored meanwhile: worker processes started then inherit it, and
-    leave the main process to finish the round and shut them down."""
-    if not ignore or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
 
 
 def _sizes(node: DictConfig, prefix: str, *keys: str) -> str:
     """``prefix.key=value`` for those of ``keys`` that ``node`` sets."""
     return ", ".join(f"{prefix}.{key}={node[key]}" for key in keys if key in node)
-
-
-def writable_run_dir(run_dir: Path) -> Path:
-    """``run_dir``, checked: a :class:`ConfigError` naming ``run_dir`` if it is not a
-    directory that can be written or, where it does not exist yet, cannot be created.
-
-    Nothing is created here (a run that writes nothing leaves no directory); a
-    temporary file without a name tests that the directory, or the nearest existing
-    one above it, can be written.
-    """
-    existing = run_dir
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    what = "cannot be written" if existing == run_dir else "cannot be created"
-    try:
-        if not existing.is_dir():
-            raise NotADirectoryError(errno.ENOTDIR, f"{existing} is not a directory")
-        with tempfile.TemporaryFile(dir=existing):
-            pass
-    except OSError as error:
-        reason = error.strerror or str(error)
-        raise ConfigError(f"run_dir={run_dir} {what}: {reason}") from error
-    return run_dir
-
-
-def clear_stale_memmap(scratch_dir: Path) -> None:
-    """Remove a killed run's memmap replay storage from ``scratch_dir`` before resuming.
-
-    A run killed with SIGKILL leaves its storage's files (``*.memmap`` and ``meta.json``,
-    which TorchRL removes at a normal exit); the run that resumes it in the same
-    directory needs the directory empty. A directory that holds any other file is left
-    alone (the storage then refuses it, naming ``buffer.scratch_dir``).
-    """
-    if not scratch_dir.is_dir():
-        return
-    files = [path for path in scratch_dir.rglob("*") if not path.is_dir()]
-    if files and all(path.suffix == ".memmap" or path.name == "meta.json" for path in files):
-        print(f"removing the replay storage files a killed run left in {scratch_dir}")
-        shutil.rmtree(scratch_dir)
-
-
-def resume_path(cfg: DictConfig) -> Path | None:
-    """The checkpoint ``cfg.resume`` names: ``auto`` is the run directory's newest, if any."""
-    if not cfg.resume:
-        return None
-    if str(cfg.resume) == "auto":
-        found = newest_checkpoint(Path(cfg.run_dir) / "checkpoints")
-        print(
-            f"resume=auto: continuing from {found}"
-            if found
-            else f"resume=auto: no checkpoint in {Path(cfg.run_dir) / 'checkpoints'}, starting afresh"
-        )
-        return found
-    return Path(cfg.resume)
 
 
 class Callback:
@@ -371,7 +183,7 @@ class Experiment:
         brought to the resumed checkpoint's step, when resuming)."""
         if self._collector is None:
             # worker processes ignore SIGINT and SIGTERM: this process ends the round
-            with _signals_ignored(self.cfg.collector.kind != "sync"):
+            with signals_ignored(self.cfg.collector.kind != "sync"):
                 self._collector = builders.build_collector(
                     self.cfg,
                     self.env,
