@@ -65,7 +65,7 @@ class MADDPG(Algorithm):
         )
         self.loss = MADDPGLoss(
             self.actor,
-            self.critic(cfg, env),
+            self.build_critic(cfg, env),
             group=agents.group,
             others_actions=cfg.algo.others_actions,
             policy_reg_coef=cfg.algo.policy_reg_coef,
@@ -88,7 +88,7 @@ class MADDPG(Algorithm):
         self.critic_action = cfg.algo.get("critic_action", "executed")
         self.correction_penalty = cfg.algo.get("correction_penalty", 0.0)
 
-    def critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
+    def build_critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
         """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""
         agents = self.agents
         params = {key: value for key, value in cfg.critic.items() if key != "kind"}
