@@ -40,7 +40,7 @@ def test_infos_carry_constraint_values() -> None:
 def test_infos_without_constraints_hold_only_the_metrics() -> None:
     env = parallel_env("navigation", n_agents=4, constraints=False)
     _, infos = env.reset(seed=0)
-    assert set(infos["agent_0"]) == {"collisions", "distance", "success"}
+    assert set(infos["agent_0"]) == {"cost", "collisions", "distance", "success"}
     parallel_api_test(env, num_cycles=30)
 
 

@@ -14,6 +14,7 @@ shape_size: 0.5            # scale of the random target shape
 edge_prob: 0.5             # probability of each extra edge beyond a spanning tree
 agent_penalty: 1.0         # C_a: cost per agent contact
 obstacle_penalty: 1.0      # C_o: cost per obstacle contact
+collision_penalty: 1.0     # weight of C_a and C_o in the reward; 0: collisions in the cost only
 n_constraint_agents: 2
 n_constraint_obstacles: 0
 constraint_margin: 0.0

@@ -11,7 +11,7 @@ uav_size: 0.1
 accel: 2.0                 # thrust
 max_speed: 1.0
 reward: table              # table: the seed's angle/distance/collision table | shaped: -distance
-collision_penalty: 10.0
+collision_penalty: 10.0    # reward penalty per UAV or obstacle overlapped; 0: in the cost only
 ground: true               # floor at z = 0 (and a floor constraint)
 n_constraint_agents: null  # other UAVs with a collision constraint (null: min(4, N - 1))
 n_constraint_obstacles: 0

@@ -10,5 +10,5 @@ n_obstacles: 0
 robot_size: 0.065          # 0.13 collision distance
 max_linear_speed: 0.5
 max_angular_speed: 3.141592653589793
-collision_penalty: 5.0
+collision_penalty: 5.0     # reward penalty of a crash (collision or out of the arena); 0: in the cost only
 constraint_margin: 0.0

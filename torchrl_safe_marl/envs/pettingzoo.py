@@ -2,7 +2,8 @@
 
 Agents are named after their group and their index in it (``agent_0``, ``agent_1``,
 …; ``pursuer_0``, ``evader_0`` in ``tag``), so that TorchRL's ``PettingZooWrapper``
-groups them as it groups mpe2's agents. Each agent's ``info`` holds its constraint
+groups them as it groups mpe2's agents. Each agent's ``info`` holds its safety cost
+of the step (``"cost"``, a float: :meth:`.Scenario.cost`, 0 at reset), its constraint
 values (``"constraint"``), their analytic jacobian where the scenario has one
 (``"constraint_jacobian"``), and the scenario's per-step metrics; with
 ``constraints=False`` the constraints are neither computed nor in the infos.
@@ -159,6 +160,7 @@ class ParticleParallelEnv(ParallelEnv):
         for name in self.agents:
             i = self._index[name]
             info = {key: float(value[0, i]) for key, value in obs.info.items()}
+            info["cost"] = float(obs.cost[0, i])
             if obs.constraints is not None:
                 info["constraint"] = obs.constraints.value[0, i].astype(np.float32)
                 if obs.constraints.jacobian is not None:

@@ -23,7 +23,9 @@ class Observation:
     """What the agents and the safety layer see, each ``[B, N, …]``.
 
     ``constraints`` is ``None`` when they were not asked for
-    (:meth:`ParticleSimulator.observe` with ``constraints=False``).
+    (:meth:`ParticleSimulator.observe` with ``constraints=False``). ``cost`` ``[B, N]``
+    is the scenario's safety cost (:meth:`.Scenario.cost`) of the state the last step
+    reached, zero in a world that has not stepped since its reset.
     """
 
     observation: np.ndarray
@@ -31,6 +33,7 @@ class Observation:
     velocity: np.ndarray
     constraints: Constraints | None
     info: dict[str, np.ndarray]
+    cost: np.ndarray
 
 
 class ParticleSimulator:
@@ -163,7 +166,7 @@ class ParticleSimulator:
         return reward, terminated, truncated
 
     def observe(self, constraints: bool = True, copy: bool = True) -> Observation:
-        """Observations, positions, constraints and metrics of the current state.
+        """Observations, positions, constraints, cost and metrics of the current state.
 
         Args:
             constraints: compute the scenario's constraints (with their jacobians);
@@ -174,12 +177,16 @@ class ParticleSimulator:
         world, scenario = self.world, self.scenario
         computed = self.constraints() if constraints else None
         position, velocity = world.agent_pos, world.agent_vel
+        cost = scenario.cost(world)
+        if not self.steps.all():
+            cost = np.where(self.steps[:, None] > 0, cost, 0.0)
         return Observation(
             observation=scenario.observation(world),
             position=position.copy() if copy else position,
             velocity=velocity.copy() if copy else velocity,
             constraints=computed,
             info=scenario.info(world),
+            cost=cost,
         )
 
     def constraints(self) -> Constraints:

@@ -15,14 +15,22 @@ key                                        shape            meaning
 ``(group, "constraint_partner")``          ``[B, n, K]``    agent a constraint couples to, or −1
 ``(group, "position")``, ``"velocity"``    ``[B, n, D]``    agent state
 ``(group, "info", name)``                  ``[B, n, 1]``    metrics: collisions, distance, …
+``(group, "cost")``                        ``[B, n, 1]``    safety cost: collisions, violations
+``"cost"``                                 ``[B, 1]``       cost summed over all the agents
 ``"entity_position"``                      ``[B, M, D]``    landmarks, obstacles, … (non-agents)
 ``"done"``, ``"terminated"``, ``"truncated"``  ``[B, 1]``    episode flags (also per group)
 =========================================  ===============  ====================================
 
+The cost is the scenario's (:meth:`.Scenario.cost`: the collisions an agent is in,
+plus boundary or ground violations where the scenario has them), an observation
+(TorchRL's ``SafetyGymnasiumWrapper`` convention for the root ``"cost"``), zero at
+reset. The root ``"cost"`` sums every agent of the world, whatever its group.
+
 The constraint keys (``constraint``, ``constraint_partner`` and the jacobians) are
 there when the env is built with ``constraints=True`` (the default); with
 ``constraints=False`` they are absent from the specs and the constraints are never
-computed, for runs that do not read them (no safety layer, no cost).
+computed, for runs that do not read them (no safety layer); the cost keys are there
+either way.
 
 Episodes that end are reset by TorchRL's usual ``_reset`` mechanism (collectors and
 ``rollout`` do it), one world at a time, leaving the others untouched.
@@ -151,6 +159,7 @@ class ParticleEnv(EnvBase):
                 "observation": unbounded(sample.observation.shape[-1]),
                 "position": unbounded(self.scenario.dim_p),
                 "velocity": unbounded(self.scenario.dim_p),
+                "cost": unbounded(1),
                 "info": Composite(
                     {name: unbounded(1) for name in sample.info},
                     shape=shape,
@@ -174,6 +183,7 @@ class ParticleEnv(EnvBase):
             )
         for key in DONE_KEYS:
             done[key] = _done_spec((num_envs, 1), device)
+        observation["cost"] = Unbounded(shape=(num_envs, 1), dtype=torch.float32, device=device)
         n_others = self.simulator.world.n_entities - self.n_agents
         observation["entity_position"] = Unbounded(
             shape=(num_envs, n_others, self.scenario.dim_p), dtype=torch.float32, device=device
@@ -245,10 +255,12 @@ class ParticleEnv(EnvBase):
         }
         source: dict[str, torch.Tensor | TensorDict] = dict(root_flags)
         source["entity_position"] = convert(self.simulator.world.pos[:, self.n_agents :])
+        source["cost"] = convert(obs.cost.sum(axis=1, keepdims=True))  # [B, 1]
         arrays = {
             "observation": (obs.observation, np.float32),
             "position": (obs.position, np.float32),
             "velocity": (obs.velocity, np.float32),
+            "cost": (obs.cost[..., None], np.float32),
         }
         if obs.constraints is not None:
             arrays.update(_constraint_entries(obs.constraints))

@@ -2,8 +2,8 @@
 
 A scenario describes one task over a batched :class:`~torchrl_safe_marl.envs.world.World`:
 which entities exist, how episodes start, what each agent observes, its reward, its
-safety constraints and the per-step metrics. All methods work on the whole batch of
-``B`` worlds at once and return arrays whose leading dims are ``[B, N]``.
+safety constraints, its safety cost and the per-step metrics. All methods work on the
+whole batch of ``B`` worlds at once and return arrays whose leading dims are ``[B, N]``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,8 @@ class Scenario(ABC):
 
     Subclasses set :attr:`name`, build the world in :meth:`make_world`, and
     implement :meth:`reset_world`, :meth:`observation`, :meth:`reward`,
-    :meth:`constraints` and :meth:`info`.
+    :meth:`constraints`, :meth:`collisions` and :meth:`info`; one with boundaries or a
+    ground overrides :meth:`cost` to add their violations.
 
     Args:
         n_agents: number of controlled agents ``N``.
@@ -127,6 +128,23 @@ class Scenario(ABC):
         """Safety constraint values (and their analytic jacobian where known)."""
 
     @abstractmethod
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of entities each agent overlaps that it must not, ``[B, N]``.
+
+        The ``collisions`` metric of :meth:`info` and the collision part of
+        :meth:`cost`; memoised on the world, so that both share one computation.
+        """
+
+    def cost(self, world: World) -> np.ndarray:
+        """Safety cost of each agent in the current state, ``[B, N]``.
+
+        By default the number of collisions the agent is in (:meth:`collisions`); a
+        scenario with boundaries or a ground adds its violations. Unlike the reward,
+        it does not depend on any penalty weight: it counts what a safe policy avoids.
+        """
+        return self.collisions(world).astype(np.float64)
+
+    @abstractmethod
     def info(self, world: World) -> dict[str, np.ndarray]:
         """Per-step metrics, each ``[B, N]`` (e.g. collisions, distance, success)."""
 
@@ -143,6 +161,18 @@ class Scenario(ABC):
 
     def extra_repr(self) -> str:
         return f"n_agents={self.n_agents}"
+
+
+def non_negative(name: str, value: float) -> float:
+    """``value`` as a float, checked to be ``≥ 0`` (a penalty weight).
+
+    Raises:
+        ValueError: naming the parameter ``name``, for a negative value.
+    """
+    value = float(value)
+    if not value >= 0.0:
+        raise ValueError(f"{name} must be non-negative, got {value}")
+    return value
 
 
 def other_agents(n_agents: int) -> np.ndarray:

@@ -19,27 +19,31 @@ Observation of agent ``i``::
 
 Reward, seed 001 eq. (15) and (17)::
 
-    R(i) = T_f(i) + C_a(i) + C_o(i) + B(i),
+    R(i) = T_f(i) + collision_penalty · (C_a(i) + C_o(i)) + B(i),
     T_f(i) = −(1/N) Σ_{j ∈ N^i} | ‖p_i − p_j‖ − ‖e_ij‖ |,
     C_a(i) = −agent_penalty · #{agents i overlaps},
     C_o(i) = −obstacle_penalty · #{obstacles i overlaps},
     B(i) = −Σ_d bound(|p_i,d| / L)   (mpe2 ``simple_tag``'s bound, with a boundary only)
 
 so ``R(i) = 0`` exactly when every edge has its length, nothing overlaps and the
-agents keep inside ``0.9·L``.
+agents keep inside ``0.9·L`` (``collision_penalty = 0``: collisions only in the cost).
+
+Cost (:meth:`.Scenario.cost`): the number of agents and obstacles the agent overlaps
+(the ``collisions`` metric), plus 1 while it reaches past the boundary,
+``|p_i,d| + r > L`` on some axis (the ``out_of_bounds`` metric, with a boundary only).
 
 Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other agents,
 the ``n_constraint_obstacles`` nearest obstacles, and with a boundary the ``2·D`` walls.
 Info: ``collisions`` (agents and obstacles overlapped), ``distance`` (mean
 ``| ‖p_i − p_j‖ − ‖e_ij‖ |`` over the agent's edges), ``success`` (every edge of the
-world within ``tolerance`` of its length).
+world within ``tolerance`` of its length), and with a boundary ``out_of_bounds``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, other_agents
+from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative, other_agents
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
@@ -63,6 +67,8 @@ class Formation(ObstacleField):
         edge_prob: probability of each edge beyond the spanning tree.
         agent_penalty: cost of overlapping another agent.
         obstacle_penalty: cost of overlapping an obstacle.
+        collision_penalty: weight of both collision terms in the reward (0: the
+            collisions count in the cost only).
         n_constraint_agents: other agents each agent has a collision constraint for,
             default ``min(2, N − 1)``.
         n_constraint_obstacles: obstacles each agent has a collision constraint for,
@@ -92,6 +98,7 @@ class Formation(ObstacleField):
         edge_prob: float = 0.5,
         agent_penalty: float = 1.0,
         obstacle_penalty: float = 1.0,
+        collision_penalty: float = 1.0,
         n_constraint_agents: int | None = None,
         n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
@@ -111,6 +118,7 @@ class Formation(ObstacleField):
         self.edge_prob = float(edge_prob)
         self.agent_penalty = float(agent_penalty)
         self.obstacle_penalty = float(obstacle_penalty)
+        self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self._init_neighbour_constraints(
             n_constraint_agents, n_constraint_obstacles, constraint_margin
         )
@@ -187,6 +195,23 @@ class Formation(ObstacleField):
         agents = slice(0, self.n_agents)
         return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
+    def collisions(self, world: World) -> np.ndarray:
+        return world.memo(
+            "collisions", lambda: self.agent_collisions(world) + self.obstacle_collisions(world)
+        )
+
+    def out_of_bounds(self, world: World) -> np.ndarray:
+        """Whether an agent reaches past the boundary, ``[B, N]`` (with a boundary only)."""
+        return world.memo(
+            "out_of_bounds",
+            lambda: (np.abs(world.agent_pos) + self.agent_size > self.boundary).any(axis=-1),
+        )
+
+    def cost(self, world: World) -> np.ndarray:
+        if self.boundary is None:
+            return super().cost(world)
+        return super().cost(world) + self.out_of_bounds(world)
+
     def observation(self, world: World) -> np.ndarray:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
         num_envs, n_agents = world.num_envs, self.n_agents
@@ -209,10 +234,12 @@ class Formation(ObstacleField):
 
     def reward(self, world: World) -> np.ndarray:
         formation = -self.edge_error(world).sum(axis=-1) / self.n_agents  # T_f, [B, N]
+        agent_weight = self.collision_penalty * self.agent_penalty
+        obstacle_weight = self.collision_penalty * self.obstacle_penalty
         reward = (
             formation
-            - self.agent_penalty * self.agent_collisions(world)
-            - self.obstacle_penalty * self.obstacle_collisions(world)
+            - agent_weight * self.agent_collisions(world)
+            - obstacle_weight * self.obstacle_collisions(world)
         )
         if self.boundary is not None:
             reward = reward - boundary_penalty(world.agent_pos, self.boundary)
@@ -227,13 +254,15 @@ class Formation(ObstacleField):
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         degree = self.edges.sum(axis=-1)  # [B, N], at least 1 (spanning tree)
-        collisions = self.agent_collisions(world) + self.obstacle_collisions(world)
         success = np.broadcast_to(self.formed(world)[:, None], (world.num_envs, self.n_agents))
-        return {
-            "collisions": collisions.astype(np.float64),
+        info = {
+            "collisions": self.collisions(world).astype(np.float64),
             "distance": self.edge_error(world).sum(axis=-1) / np.maximum(degree, 1),
             "success": success.astype(np.float64),
         }
+        if self.boundary is not None:
+            info["out_of_bounds"] = self.out_of_bounds(world).astype(np.float64)
+        return info
 
     def extra_repr(self) -> str:
         return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, boundary={self.boundary}"

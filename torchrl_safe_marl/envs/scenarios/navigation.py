@@ -17,13 +17,18 @@ above with zeros for the entities not observed.
 
 Reward (mpe2 ``SimpleEnv._execute_world_step`` with ``local_ratio``)::
 
-    r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖) + local_ratio · (−#{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
+    r_i = (1 − local_ratio) · (−Σ_l min_j ‖p_j − p_l‖)
+          + local_ratio · (−collision_penalty · #{j ≠ i : ‖p_i − p_j‖ < r_i + r_j})
+
+(mpe2: ``collision_penalty = 1``; 0 leaves collisions to the cost alone).
 
 Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other agents.
 Positions are drawn as in mpe2, each uniform in ``[-1, 1]``, so an episode may start
 with agents overlapping; ``spawn_apart=True`` redraws agents closer than
 ``2 · agent_size`` (:func:`.placement.place_apart`), so that every episode starts in
 the safe set, as a safety study needs.
+Cost (:meth:`.Scenario.cost`): the number of other agents the agent overlaps, the
+``collisions`` metric (there is no boundary).
 Info: ``collisions`` (other agents overlapped), ``distance`` (Σ over landmarks of the
 nearest agent's distance, the same for every agent), ``success`` (every landmark
 within 0.1 of an agent, mpe2's capture radius).
@@ -33,7 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import entity_layout, other_agents
+from torchrl_safe_marl.envs.scenarios.base import entity_layout, non_negative, other_agents
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
@@ -56,6 +61,8 @@ class Navigation(NeighbourConstraints):
         n_landmarks: number of landmarks, default ``N``.
         local_ratio: weight of the local collision penalty against the global
             coverage reward (mpe2 default 0.5).
+        collision_penalty: reward penalty per collision, before ``local_ratio``
+            (mpe2: 1; 0 takes the collisions out of the reward, not out of the cost).
         agent_size: agent radius (mpe2: 0.15).
         n_constraint_agents: other agents each agent has a collision constraint for,
             default ``min(2, N − 1)``.
@@ -96,6 +103,7 @@ class Navigation(NeighbourConstraints):
         n_agents: int = 3,
         n_landmarks: int | None = None,
         local_ratio: float = 0.5,
+        collision_penalty: float = 1.0,
         agent_size: float = 0.15,
         n_constraint_agents: int | None = None,
         constraint_margin: float = 0.0,
@@ -112,6 +120,7 @@ class Navigation(NeighbourConstraints):
             raise ValueError(f"local_ratio must be in [0, 1], got {local_ratio}")
         self.n_landmarks = self.n_agents if n_landmarks is None else int(n_landmarks)
         self.local_ratio = float(local_ratio)
+        self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self.agent_size = float(agent_size)
         self._init_neighbour_constraints(n_constraint_agents, None, constraint_margin)
         self.include_comm = include_comm
@@ -167,6 +176,9 @@ class Navigation(NeighbourConstraints):
         agents = slice(0, self.n_agents)
         return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
 
+    def collisions(self, world: World) -> np.ndarray:
+        return self.agent_collisions(world)
+
     def observation(self, world: World) -> np.ndarray:
         """mpe2 ``simple_spread`` ``Scenario.observation``, for every agent at once."""
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
@@ -196,7 +208,7 @@ class Navigation(NeighbourConstraints):
 
     def reward(self, world: World) -> np.ndarray:
         global_reward = -self.coverage_distance(world)  # [B]
-        local_reward = -self.agent_collisions(world).astype(np.float64)  # [B, N]
+        local_reward = -self.collision_penalty * self.agent_collisions(world)  # [B, N]
         return (1.0 - self.local_ratio) * global_reward[:, None] + self.local_ratio * local_reward
 
     def covered(self, world: World) -> np.ndarray:
@@ -206,7 +218,7 @@ class Navigation(NeighbourConstraints):
     def info(self, world: World) -> dict[str, np.ndarray]:
         shape = (world.num_envs, self.n_agents)
         return {
-            "collisions": self.agent_collisions(world).astype(np.float64),
+            "collisions": self.collisions(world).astype(np.float64),
             "distance": np.broadcast_to(self.coverage_distance(world)[:, None], shape),
             "success": np.broadcast_to(self.covered(world)[:, None], shape).astype(np.float64),
         }

@@ -20,12 +20,16 @@ observation has fixed slot counts, its size independent of ``N`` and ``M``.
 
 Reward, seed 001 eq. (15)–(16) with navigation's ``local_ratio`` weighting::
 
-    r_i = (1 − local_ratio) · T_s + local_ratio · (C_a(i) + C_o(i)),
+    r_i = (1 − local_ratio) · T_s + local_ratio · collision_penalty · (C_a(i) + C_o(i)),
     T_s = −Σ_l min_j ‖p_j − p_l‖,
     C_a(i) = −#{agents i overlaps},  C_o(i) = −obstacle_penalty · #{obstacles i overlaps}
 
+(``collision_penalty = 0``: the collisions only in the cost).
+
 Constraints: the ``n_constraint_agents`` nearest other agents, then the
 ``n_constraint_obstacles`` nearest obstacles (see :mod:`.constraints`).
+Cost (:meth:`.Scenario.cost`): the number of agents and obstacles the agent overlaps,
+the ``collisions`` metric (there is no boundary).
 Info: ``collisions`` (agents and obstacles overlapped), ``obstacle_collisions``,
 ``distance`` (``−T_s``, the same for every agent), ``success`` (every landmark within
 0.1 of an agent). Agents and landmarks are drawn in ``[−1, 1]^D`` as in navigation,
@@ -64,9 +68,10 @@ class Obstacles(ObstacleField, Navigation):
         knn_mode: ``"compact"`` (nearest first, zero padded) or ``"masked"`` (the full
             layout, zeros for the entities not observed).
         **navigation_kwargs: the other parameters of :class:`.Navigation`
-            (``n_landmarks``, ``local_ratio``, ``agent_size``, ``n_constraint_agents``,
-            ``constraint_margin``, ``include_comm``, ``terminate_on_success``,
-            ``spawn_apart``, here ``True`` by default).
+            (``n_landmarks``, ``local_ratio``, ``collision_penalty``, which here
+            weighs agent and obstacle collisions alike, ``agent_size``,
+            ``n_constraint_agents``, ``constraint_margin``, ``include_comm``,
+            ``terminate_on_success``, ``spawn_apart``, here ``True`` by default).
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -94,6 +99,7 @@ class Obstacles(ObstacleField, Navigation):
         n_constraint_obstacles: int | None = None,
         n_landmarks: int | None = None,
         local_ratio: float = 0.5,
+        collision_penalty: float = 1.0,
         agent_size: float = 0.15,
         n_constraint_agents: int | None = None,
         constraint_margin: float = 0.0,
@@ -109,6 +115,7 @@ class Obstacles(ObstacleField, Navigation):
             n_agents,
             n_landmarks=n_landmarks,
             local_ratio=local_ratio,
+            collision_penalty=collision_penalty,
             agent_size=agent_size,
             n_constraint_agents=n_constraint_agents,
             constraint_margin=constraint_margin,
@@ -156,13 +163,16 @@ class Obstacles(ObstacleField, Navigation):
         obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
         return np.concatenate([super().observation(world), obstacle_rel], axis=-1, dtype=np.float32)
 
+    def collisions(self, world: World) -> np.ndarray:
+        return world.memo(
+            "collisions", lambda: self.agent_collisions(world) + self.obstacle_collisions(world)
+        )
+
     def reward(self, world: World) -> np.ndarray:
         penalty = self.obstacle_penalty * self.obstacle_collisions(world)  # [B, N]
-        return super().reward(world) - self.local_ratio * penalty
+        return super().reward(world) - self.local_ratio * self.collision_penalty * penalty
 
     def info(self, world: World) -> dict[str, np.ndarray]:
-        info = super().info(world)
-        obstacle_collisions = self.obstacle_collisions(world).astype(np.float64)
-        info["collisions"] = info["collisions"] + obstacle_collisions
-        info["obstacle_collisions"] = obstacle_collisions
+        info = super().info(world)  # its collisions: agents and obstacles
+        info["obstacle_collisions"] = self.obstacle_collisions(world).astype(np.float64)
         return info

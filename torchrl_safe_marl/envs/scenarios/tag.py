@@ -30,6 +30,10 @@ Constraints (see :mod:`.constraints`): a catch is the pursuers' goal and the eva
 loss, not a safety violation, so agents are constrained only against their
 ``n_constraint_agents`` nearest *team mates* (slots beyond a team's size are inactive,
 ``constraints.ABSENT_VALUE``), then the ``n_constraint_obstacles`` nearest obstacles.
+Cost (:meth:`.Scenario.cost`): the number of team mates and obstacles the agent
+overlaps, the ``collisions`` metric; catches are not in it, and the arena has no hard
+boundary (mpe2's soft ``bound`` is a reward term). The reward has no collision term,
+so there is no ``collision_penalty``.
 Info: ``catches`` (pursuer: evaders it overlaps; evader: pursuers overlapping it),
 ``collisions`` (team mates and obstacles overlapped), ``distance`` (pursuer: to the
 nearest evader; evader: to the nearest pursuer), ``success`` (pursuer: every evader

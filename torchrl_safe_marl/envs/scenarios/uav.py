@@ -31,7 +31,12 @@ target after and before the step. The rows overlap (``α < 0.1`` also satisfies
      0  if α < 1.5 and d = d_prev
 
 plus ``−collision_penalty`` (seed: 10) for every UAV and obstacle overlapped.
-Reward ``"shaped"``: ``−d − collision_penalty · collisions``.
+Reward ``"shaped"``: ``−d − collision_penalty · collisions``. With
+``collision_penalty = 0`` the collisions count in the cost only.
+
+Cost (:meth:`.Scenario.cost`): the number of UAVs and obstacles the UAV overlaps (the
+``collisions`` metric), plus, with ``ground``, 1 while it rests on the ground,
+``p_z ≤ r`` (the ``ground_contact`` metric).
 
 ``d_prev`` is scenario state: :meth:`UAV.after_step` moves the distance of the state
 before the step into ``prev_distance`` ``[B, N]`` and records the new one; a reset
@@ -53,7 +58,8 @@ linearization at the proposed action finds that turn unless the thrust's sensiti
 pitch and yaw is orthogonal to the constraint, as for two UAVs flying exactly head-on.
 
 Info: ``collisions`` (UAVs and obstacles overlapped), ``distance`` (to the UAV's own
-target), ``success`` (within ``capture_radius`` of it), ``angle`` (``α``).
+target), ``success`` (within ``capture_radius`` of it), ``angle`` (``α``), and with
+``ground`` ``ground_contact``.
 """
 
 from __future__ import annotations
@@ -61,7 +67,7 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_safe_marl.envs.actuators import ThrustActuator
-from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative
 from torchrl_safe_marl.envs.scenarios.constraints import stopping_points
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
@@ -92,7 +98,8 @@ class UAV(TargetScenario):
         accel: thrust per unit mass.
         max_speed: speed limit of the UAVs.
         reward: ``"table"`` (the seed's table) or ``"shaped"`` (negative distance).
-        collision_penalty: cost of each UAV or obstacle overlapped (seed: 10).
+        collision_penalty: reward penalty of each UAV or obstacle overlapped
+            (seed: 10; 0: in the cost only).
         ground: bound the arena below by ``z = 0``.
         n_constraint_agents: other UAVs each UAV has a collision constraint for,
             the nearest by coasting-path distance, default ``min(4, N − 1)``.
@@ -161,7 +168,7 @@ class UAV(TargetScenario):
         self.accel = float(accel)
         self.max_speed = float(max_speed)
         self.reward_kind = reward
-        self.collision_penalty = float(collision_penalty)
+        self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self.ground = ground
         self.local_observation = LocalObservation(
             num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
@@ -227,6 +234,15 @@ class UAV(TargetScenario):
 
         return world.memo("heading_angle", compute)
 
+    def ground_contact(self, world: World) -> np.ndarray:
+        """Whether a UAV rests on the ground, ``p_z ≤ r``, ``[B, N]`` (with ``ground`` only)."""
+        return world.memo("ground_contact", lambda: world.agent_pos[..., 2] <= self.uav_size)
+
+    def cost(self, world: World) -> np.ndarray:
+        if not self.ground:
+            return super().cost(world)
+        return super().cost(world) + self.ground_contact(world)
+
     def observation(self, world: World) -> np.ndarray:
         pos = world.agent_pos  # [B, N, 3]
         num_envs, n_agents = world.num_envs, self.n_agents
@@ -287,12 +303,15 @@ class UAV(TargetScenario):
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         distance = self.target_distance(world)
-        return {
+        info = {
             "collisions": self.collisions(world).astype(np.float64),
             "distance": distance,
             "success": (distance < self.capture_radius).astype(np.float64),
             "angle": self.heading_angle(world),
         }
+        if self.ground:
+            info["ground_contact"] = self.ground_contact(world).astype(np.float64)
+        return info
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, reward={self.reward_kind!r}"

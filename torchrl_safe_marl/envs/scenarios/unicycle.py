@@ -37,6 +37,12 @@ the same ratio)::
     r_i = u_i · (g_i − p_i)/‖g_i − p_i‖ / max_linear_speed
           − collision_penalty · [i overlaps a robot or obstacle, or is out of the arena]
 
+(``collision_penalty = 0``: crashes only in the cost and the termination).
+
+Cost (:meth:`.Scenario.cost`): the number of robots and obstacles the robot overlaps
+(the ``collisions`` metric), plus 1 while it reaches past an arena wall (the
+``out_of_bounds`` metric).
+
 Constraints (see :mod:`.constraints`): the ``n_constraint_agents`` nearest other
 robots, the ``n_constraint_obstacles`` nearest obstacles and the 4 arena walls.
 Info: ``collisions`` (robots and obstacles overlapped), ``out_of_bounds``,
@@ -49,7 +55,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
     OBSTACLE_COLOR,
@@ -73,7 +79,8 @@ class Unicycle(TargetScenario):
         target_radius: distance of the targets from the centre (seed: 0.25).
         max_linear_speed: speed at ``a_v = ±1``.
         max_angular_speed: turn rate at ``a_ω = ±1``, rad per unit time.
-        collision_penalty: cost of a collision (seed: 5000 against a goal scale of 1000).
+        collision_penalty: reward penalty of a collision or of leaving the arena
+            (seed: 5000 against a goal scale of 1000; 0: in the cost only).
         n_constraint_agents: other robots each robot has a collision constraint for,
             default ``min(2, N − 1)``.
         n_constraint_obstacles: obstacles each robot has a collision constraint for,
@@ -124,7 +131,7 @@ class Unicycle(TargetScenario):
         self.robot_size = float(robot_size)
         self.max_linear_speed = float(max_linear_speed)
         self.max_angular_speed = float(max_angular_speed)
-        self.collision_penalty = float(collision_penalty)
+        self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         angle = -np.pi / 2 + 2 * np.pi * np.arange(self.n_agents) / self.n_agents
         self.targets = target_radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1)  # [N, 2]
         self.heading = np.zeros((0, self.n_agents))  # θ, [B, N]
@@ -168,7 +175,10 @@ class Unicycle(TargetScenario):
     # ---- per-step quantities -------------------------------------------------------------
     def out_of_bounds(self, world: World) -> np.ndarray:
         """Whether a robot reaches past an arena wall, ``[B, N]``."""
-        return (np.abs(world.agent_pos) + self.robot_size > self.arena).any(axis=-1)
+        return world.memo(
+            "out_of_bounds",
+            lambda: (np.abs(world.agent_pos) + self.robot_size > self.arena).any(axis=-1),
+        )
 
     def crashed(self, world: World) -> np.ndarray:
         """Whether a robot collides or leaves the arena, ``[B, N]``."""
@@ -194,6 +204,9 @@ class Unicycle(TargetScenario):
         direction = self.to_target(world) / np.maximum(self.target_distance(world), _EPS)[..., None]
         approach = np.einsum("bnd,bnd->bn", world.agent_vel, direction) / self.max_linear_speed
         return approach - self.collision_penalty * self.crashed(world)
+
+    def cost(self, world: World) -> np.ndarray:
+        return super().cost(world) + self.out_of_bounds(world)
 
     def constraints(self, world: World) -> Constraints:
         return self.neighbour_constraints(world, None, boundary=self.arena)
