@@ -93,7 +93,7 @@ class TrainingLoop:
     """The parts one budgeted run needs.
 
     ``stored`` picks what of a collected batch goes to the buffer, ``update`` is one
-    gradient step on a minibatch, ``after_collection(frames)`` and
+    gradient step on a minibatch, ``after_collection(batch)`` and
     ``after_updates(buffer)`` the exploration's bookkeeping, and ``evaluate`` the mean
     deterministic episode reward.
     """
@@ -103,7 +103,7 @@ class TrainingLoop:
     buffer: TensorDictReplayBuffer
     stored: Callable[[TensorDictBase], TensorDictBase]
     update: Callable[[TensorDictBase], object]
-    after_collection: Callable[[int], None]
+    after_collection: Callable[[TensorDictBase], None]
     after_updates: Callable[[TensorDictReplayBuffer], None]
     evaluate: Callable[[], float]
 
@@ -354,7 +354,7 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
         buffer=buffer,
         stored=lambda batch: batch,  # the tutorial stores the whole batch of its group
         update=update,
-        after_collection=exploration.step,
+        after_collection=lambda batch: exploration.step(batch.numel()),
         after_updates=lambda buffer: None,
         evaluate=lambda: reference_evaluate(eval_env, actor, cfg.eval.episodes, max_steps),
     )
@@ -404,7 +404,7 @@ class BudgetedRun:
                 batch = next(self.batches)
             frames = batch.numel()
             loop.buffer.extend(loop.stored(batch).reshape(-1))
-            loop.after_collection(frames)
+            loop.after_collection(batch)
             if (
                 frames_before + frames >= self.init_random_frames
                 and len(loop.buffer) >= self.batch_size

@@ -34,3 +34,8 @@ def compose_config(overrides: Sequence[str] = (), run_dir: Path | str | None = N
     with open_dict(cfg):
         cfg.run_dir = str(run_dir or "unused")
     return cfg
+
+
+def steps_of(counters: dict) -> tuple[int, int]:
+    """The frames collected and the gradient steps taken, of a checkpoint's counters."""
+    return counters["frames"], counters["updates"]

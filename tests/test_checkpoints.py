@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from app_config import CONF, TINY_RUN, compose_config
+from app_config import CONF, TINY_RUN, compose_config, steps_of
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl import train as train_app
@@ -330,7 +330,7 @@ def test_a_version_1_checkpoint_still_resumes(uninterrupted_run, tmp_path) -> No
     overrides = [o for o in EXACT if not o.startswith("collector.total_frames")]
     resume = [*overrides, "collector.total_frames=400", f"resume={tmp_path / 'v1.pt'}"]
     train(compose_config(resume, tmp_path / "new"))
-    assert load_checkpoint(tmp_path / "new")["counters"] == {"frames": 400, "updates": 4 + 2}
+    assert steps_of(load_checkpoint(tmp_path / "new")["counters"]) == (400, 4 + 2)
 
 
 def test_command_line_sigterm_writes_a_checkpoint_and_names_the_resume_command(tmp_path):

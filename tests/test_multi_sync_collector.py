@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import torch
+from app_config import steps_of
 from hydra import compose, initialize_config_dir
 
 from torchrl_safe_marl.algorithms import MADDPG
@@ -76,4 +77,4 @@ def test_multi_sync_run_through_the_app_trains_and_shuts_down(tmp_path: Path) ->
     assert "final deterministic evaluation" in done.stdout
     state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     # rounds at 200 (random warm-up, 100 frames a worker), 400 and 600 frames
-    assert state["counters"] == {"frames": 600, "updates": 6}
+    assert steps_of(state["counters"]) == (600, 6)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from app_config import compose_config
+from app_config import compose_config, steps_of
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.algorithms import Reinforce
@@ -56,7 +56,7 @@ def test_tiny_run_logs_the_off_policy_names_and_checkpoints(tmp_path: Path) -> N
         "checkpoint_000000300.pt",
     ]
     state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
-    assert state["counters"] == {"frames": 300, "updates": 3}  # one step per batch
+    assert steps_of(state["counters"]) == (300, 3)  # one step per batch
 
 
 def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> None:
@@ -67,7 +67,8 @@ def test_resume_continues_networks_optimisers_and_counters(tmp_path: Path) -> No
     resume = f"resume={first / 'checkpoints' / 'last.pt'}"
     train(compose_config([*TINY, "collector.total_frames=400", resume], second))
     after = load_checkpoint(second / "checkpoints" / "last.pt")
-    assert after["counters"] == {"frames": 400, "updates": 4}
+    assert steps_of(after["counters"]) == (400, 4)
+    assert after["counters"]["cost"] >= before["counters"]["cost"]  # the cost paid goes on
     assert (first / "checkpoints" / "checkpoint_000000300.pt").is_file()
     # one more Adam step on the restored state, not a fresh start
     for name in ("actor", "critic"):

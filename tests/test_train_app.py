@@ -100,7 +100,9 @@ def test_tiny_run_writes_logs_and_checkpoints(tmp_path: Path) -> None:
     assert list(steps) == [200, 400]  # the last round's evaluation is the final one, once
     assert rewards[-1] == pytest.approx(stats["episode_reward"])
     state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
-    assert state["counters"] == {"frames": 400, "updates": 6}  # rounds at 200, 300, 400 frames
+    counters = state["counters"]
+    assert (counters["frames"], counters["updates"]) == (400, 6)  # rounds at 200, 300, 400 frames
+    assert counters["cost"] >= 0.0  # the cost of every collected frame, summed
 
 
 def test_resume_continues_counters_and_keeps_earlier_checkpoints(tmp_path: Path) -> None:

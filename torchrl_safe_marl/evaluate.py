@@ -43,7 +43,12 @@ from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import CheckpointError, load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
-from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes, mean_of
+from torchrl_safe_marl.training.metrics import (
+    evaluation_rollout,
+    first_episodes,
+    mean_of,
+    safety_stats,
+)
 from torchrl_safe_marl.training.plots import plot_trajectories
 
 DEFAULTS = {
@@ -253,6 +258,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         results[name] = {
             **mean_of(summaries),
             "episode_reward_std": summaries["episode_reward"].std().item(),
+            **safety_stats(rollouts[name], group),
         }
 
     metrics = [
@@ -260,10 +266,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "episode_reward_std",
         *(f"{team}_episode_reward" for team in teams),
         "collisions",
+        "cost_return",
+        "violation",
         "distance",
         "success",
         "length",
     ]
+    if safety is not None:
+        metrics += ["correction", "infeasible"]
     print(
         f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
         f"({state['counters']['frames']} frames, {options.actor} actor"
@@ -272,7 +282,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     print("| policy | " + " | ".join(metrics) + " |")
     print("|---" * (len(metrics) + 1) + "|")
     for name, values in results.items():
-        print(f"| {name} | " + " | ".join(f"{values[m]:.2f}" for m in metrics) + " |")
+        cells = (f"{values[m]:.2f}" if m in values else "–" for m in metrics)
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
     rollout = rollouts["checkpoint"]
     base = builders.base_env(env)

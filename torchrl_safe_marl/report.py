@@ -9,12 +9,16 @@ after its last checkpoint); the value logged last counts. The report groups
 the runs by their overrides without ``seed``, and prints a markdown table of the final
 evaluation metrics (mean ± std over seeds per setting), with each team's reward where
 the runs logged one. Learning curves (mean with a ±1 std band over seeds) are saved
-as PNG next to the table (``report.md``).
+as PNG next to the table (``report.md``), and every run's evaluations, cost metrics
+included, go to ``marl_eval.json`` in the layout of marl-eval
+(``env → task → algorithm → run → step → metric: [values]``), so that marl-eval or
+rliable can read the study.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -26,7 +30,24 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from torchrl_safe_marl.training.plots import plot_learning_curves
 
-FINAL_METRICS = ("eval/episode_reward", "eval/distance", "eval/collisions", "eval/success")
+FINAL_METRICS = (
+    "eval/episode_reward",
+    "eval/distance",
+    "eval/collisions",
+    "eval/success",
+    "eval/cost_return",
+    "eval/violation",
+    "train/cumulative_cost",
+)
+# marl-eval's metric names for ours; "return" is the one its tools look for
+MARL_EVAL_METRICS = {
+    "eval/episode_reward": "return",
+    "eval/cost_return": "cost_return",
+    "eval/violation": "violation",
+    "eval/collisions": "collisions",
+    "eval/success": "success",
+}
+MARL_EVAL_ENV = "particle_world"
 TEAM_REWARD = "_episode_reward"  # eval/<team>_episode_reward, where the group holds several teams
 IGNORED_OVERRIDES = ("seed", "hydra.", "run_dir", "progress_bar")
 
@@ -39,6 +60,13 @@ class Run:
     setting: str
     seed: int | None
     scalars: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def task(self) -> str:
+        """The run's scenario (``env.scenario`` of its ``.hydra/config.yaml``)."""
+        config = self.path / ".hydra" / "config.yaml"
+        env = (yaml.safe_load(config.read_text()) or {}).get("env", {}) if config.is_file() else {}
+        return str(env.get("scenario", "unknown"))
 
 
 CSV_SCALARS = ("csv", "scalars")  # <run_dir>/csv/scalars/<tag>.csv: "step,value" lines
@@ -135,6 +163,50 @@ def summary_table(runs: list[Run], metrics: tuple[str, ...] = FINAL_METRICS) -> 
     return "\n".join(lines)
 
 
+def marl_eval_results(runs: list[Run]) -> dict:
+    """The runs' evaluations in marl-eval's layout.
+
+    ``particle_world → scenario → setting → run_<seed> → step_<k>`` holds the frames
+    (``step_count``) and each evaluation metric as a one-element list (the logged mean
+    over the evaluation episodes), with ``cumulative_cost``, the cost of every frame
+    collected up to that evaluation; ``absolute_metrics`` holds the last evaluation's.
+    """
+    results: dict = defaultdict(lambda: defaultdict(dict))
+    for index, run in enumerate(runs):
+        if "eval/episode_reward" not in run.scalars:
+            continue
+        steps = run.scalars["eval/episode_reward"][0]
+        entries: dict[str, dict] = {}
+        for k, step in enumerate(steps):
+            entry = {"step_count": int(step)}
+            for tag, name in MARL_EVAL_METRICS.items():
+                value = _value_at(run.scalars.get(tag), step)
+                if value is not None:
+                    entry[name] = [value]
+            cost = _value_at(run.scalars.get("train/cumulative_cost"), step, at_or_before=True)
+            if cost is not None:
+                entry["cumulative_cost"] = [cost]
+            entries[f"step_{k}"] = entry
+        last = dict(entries[f"step_{len(steps) - 1}"])
+        last.pop("step_count")
+        entries["absolute_metrics"] = last
+        name = f"run_{run.seed if run.seed is not None else index}"
+        results[run.task][run.setting][name] = entries
+    return {MARL_EVAL_ENV: results}
+
+
+def _value_at(
+    curve: tuple[np.ndarray, np.ndarray] | None, step: int, at_or_before: bool = False
+) -> float | None:
+    """The curve's value logged at ``step`` (or, with ``at_or_before``, the last one
+    logged up to it); ``None`` where there is none."""
+    if curve is None:
+        return None
+    steps, values = curve
+    at = np.flatnonzero(steps <= step) if at_or_before else np.flatnonzero(steps == step)
+    return float(values[at[-1]]) if at.size else None
+
+
 def team_rewards(runs: list[Run]) -> list[str]:
     """The per-team evaluation rewards that any run logged (chasing: pursuers, evaders)."""
     tags = {tag for run in runs for tag in run.scalars if tag.startswith("eval/")}
@@ -184,8 +256,9 @@ def main(argv: list[str] | None = None) -> str:
         if path is not None:
             lines.append(f"![{metric}]({path.name})")
     (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "marl_eval.json").write_text(json.dumps(marl_eval_results(runs), indent=1) + "\n")
     print(table)
-    print(f"\nreport: {out / 'report.md'}")
+    print(f"\nreport: {out / 'report.md'}, marl-eval results: {out / 'marl_eval.json'}")
     return table
 
 

@@ -28,6 +28,7 @@ own, as ``optional``: composing ``conf/`` without this module registered gives n
 - ``train``: ``config.yaml``, the whole config, each group at its base schema;
 - ``collector_multi_sync``: ``collector/multi_sync.yaml`` (``num_workers``);
 - ``algo_off_policy``: ``algo/maddpg.yaml`` and ``iddpg.yaml`` (target networks, replay);
+- ``algo_lagrangian``: ``algo/maddpg_lagrangian.yaml`` (a cost limit and λ's rule);
 - ``algo_reinforce``: ``algo/reinforce.yaml`` (on-policy, with a baseline);
 - ``safety_layer``: ``safety/layer.yaml`` and ``learned.yaml`` (the layer and its model).
 """
@@ -244,6 +245,29 @@ class OffPolicyAlgoConfig(AlgoConfig):
 
 
 @dataclass
+class LagrangianConfig:
+    """``algo.lagrangian`` of ``conf/algo/maddpg_lagrangian.yaml``: λ's update rule."""
+
+    rule: str = known("torchrl_safe_marl.objectives:UPDATE_RULES")
+    initial_value: float = at_least(0)
+    lr: float = positive()
+    kp: float = at_least(0)
+    ki: float = at_least(0)
+    kd: float = at_least(0)
+    ema_alpha: float = within(0, 1)
+    d_delay: int = positive(integer=True)
+    max_value: float = positive()
+
+
+@dataclass
+class LagrangianAlgoConfig(OffPolicyAlgoConfig):
+    """``conf/algo/maddpg_lagrangian.yaml``."""
+
+    cost_limit: float = at_least(0)
+    lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
+
+
+@dataclass
 class ReinforceAlgoConfig(AlgoConfig):
     """``conf/algo/reinforce.yaml``."""
 
@@ -306,6 +330,7 @@ SCHEMAS: dict[str, type] = {
     "train": TrainConfig,
     "collector_multi_sync": MultiSyncCollectorConfig,
     "algo_off_policy": OffPolicyAlgoConfig,
+    "algo_lagrangian": LagrangianAlgoConfig,
     "algo_reinforce": ReinforceAlgoConfig,
     "safety_layer": SafetyLayerConfig,
 }

@@ -2,9 +2,15 @@
 
 from torchrl_safe_marl.algorithms.common import Algorithm
 from torchrl_safe_marl.algorithms.maddpg import MADDPG
+from torchrl_safe_marl.algorithms.maddpg_lagrangian import MADDPGLagrangian
 from torchrl_safe_marl.algorithms.reinforce import Reinforce
 
 # ``algo.name`` of the config: the algorithm class
-ALGORITHMS: dict[str, type[Algorithm]] = {"maddpg": MADDPG, "iddpg": MADDPG, "reinforce": Reinforce}
+ALGORITHMS: dict[str, type[Algorithm]] = {
+    "maddpg": MADDPG,
+    "iddpg": MADDPG,
+    "maddpg_lagrangian": MADDPGLagrangian,
+    "reinforce": Reinforce,
+}
 
-__all__ = ["ALGORITHMS", "MADDPG", "Algorithm", "Reinforce"]
+__all__ = ["ALGORITHMS", "MADDPG", "Algorithm", "MADDPGLagrangian", "Reinforce"]

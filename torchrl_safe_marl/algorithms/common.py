@@ -21,6 +21,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
+from torchrl_safe_marl.objectives import TargetUpdates
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents, agents_of
 from torchrl_safe_marl.training.update import gradient_step
@@ -44,7 +45,7 @@ class Algorithm(ABC):
     actor: TensorDictModuleBase
     loss: LossModule
     optimizers: dict[str, torch.optim.Optimizer]
-    target_updater: SoftUpdate | None
+    target_updater: SoftUpdate | TargetUpdates | None
     collection_policy: TensorDictModuleBase
     evaluation_policy: TensorDictModuleBase
 
@@ -78,9 +79,9 @@ class Algorithm(ABC):
             self.loss, self.optimizers, self.target_updater, data, self.cfg.algo.max_grad_norm
         )
 
-    def after_collection(self, frames: int) -> None:
-        """Called once per collected batch of ``frames`` frames (noise annealing); nothing
-        by default."""
+    def after_collection(self, batch: TensorDictBase) -> None:
+        """Called once per collected ``[B, T]`` batch (noise annealing, a Lagrange
+        multiplier's update from the episodes it ends); nothing by default."""
         return None
 
     def after_updates(self, buffer: ReplayBuffer | None) -> None:

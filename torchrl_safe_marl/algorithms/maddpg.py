@@ -12,15 +12,15 @@ from __future__ import annotations
 
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
-from torchrl.objectives import ValueEstimators
+from torchrl.objectives import LossModule, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
 from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic, make_exploration
-from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss
+from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss, TargetUpdates
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents
 from torchrl_safe_marl.training.config import config_section
@@ -63,30 +63,35 @@ class MADDPG(Algorithm):
         self.evaluation_policy = (
             self.actor if safety is None else TensorDictSequential(self.actor, safety)
         )
-        self.loss = MADDPGLoss(
-            self.actor,
-            self.build_critic(cfg, env),
-            group=agents.group,
-            others_actions=cfg.algo.others_actions,
-            policy_reg_coef=cfg.algo.policy_reg_coef,
-        )
+        self.loss = self.build_loss(cfg, env)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.algo.gamma)
-        self.target_updater = FusedSoftUpdate(self.loss, tau=cfg.algo.tau)
-        # fused: one kernel updates all of a network's parameters (the default loops)
-        self.optimizers = {
-            "actor": torch.optim.Adam(
-                self.loss.actor_network_params.values(True, True), lr=cfg.algo.lr_actor, fused=True
-            ),
-            "critic": torch.optim.Adam(
-                self.loss.value_network_params.values(True, True),
-                lr=cfg.algo.lr_critic,
-                fused=True,
-            ),
-        }
+        self.target_updater = self.build_target_updater(cfg)
+        self.optimizers = self.build_optimizers(cfg)
         # checked against CRITIC_ACTIONS by the config schema; checkpoints of runs
         # configured before these keys moved to algo/ are only evaluated
         self.critic_action = cfg.algo.get("critic_action", "executed")
         self.correction_penalty = cfg.algo.get("correction_penalty", 0.0)
+
+    def build_loss(self, cfg: DictConfig, env: EnvBase) -> LossModule:
+        """MADDPG's loss on :attr:`actor` and a critic of ``cfg.critic``."""
+        return MADDPGLoss(
+            self.actor,
+            self.build_critic(cfg, env),
+            group=self.agents.group,
+            others_actions=cfg.algo.others_actions,
+            policy_reg_coef=cfg.algo.policy_reg_coef,
+        )
+
+    def build_target_updater(self, cfg: DictConfig) -> FusedSoftUpdate | TargetUpdates:
+        """Soft updates (rate ``cfg.algo.tau``) of the loss's target networks."""
+        return FusedSoftUpdate(self.loss, tau=cfg.algo.tau)
+
+    def build_optimizers(self, cfg: DictConfig) -> dict[str, torch.optim.Optimizer]:
+        """One Adam each for the actors and the critics (fused: one kernel a network)."""
+        return {
+            "actor": fused_adam(self.loss.actor_network_params, cfg.algo.lr_actor),
+            "critic": fused_adam(self.loss.value_network_params, cfg.algo.lr_critic),
+        }
 
     def build_critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
         """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""
@@ -146,11 +151,15 @@ class MADDPG(Algorithm):
             transitions.set(reward, transitions.get(reward) - self.correction_penalty * correction)
         return transitions.reshape(-1)
 
-    def after_collection(self, frames: int) -> None:
-        self.exploration.step(frames)
+    def after_collection(self, batch: TensorDictBase) -> None:
+        self.exploration.step(batch.numel())
 
     def after_updates(self, buffer: ReplayBuffer | None) -> None:
         self.exploration.after_update(buffer)
 
     def round_stats(self, batch: TensorDictBase) -> dict[str, float]:
         return {"sigma": float(self.exploration.sigma)}
+
+
+def fused_adam(params: TensorDictParams, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params.values(True, True), lr=lr, fused=True)

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDictBase, is_tensor_collection
 from torchrl.objectives import SoftUpdate
 
-__all__ = ["FusedSoftUpdate"]
+__all__ = ["FusedSoftUpdate", "TargetUpdates"]
 
 
 class FusedSoftUpdate(SoftUpdate):
@@ -40,3 +40,19 @@ class FusedSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(
             [targets[i] for i in floating], [sources[i] for i in floating], 1.0 - self.eps
         )
+
+
+class TargetUpdates:
+    """Several target updaters stepped as one, for a loss made of several losses
+    (MADDPG-Lagrangian's reward and cost losses each have their targets).
+
+    Args:
+        *updaters: the updaters, stepped in order.
+    """
+
+    def __init__(self, *updaters: SoftUpdate) -> None:
+        self.updaters = updaters
+
+    def step(self) -> None:
+        for updater in self.updaters:
+            updater.step()

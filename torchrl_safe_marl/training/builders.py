@@ -35,6 +35,7 @@ from torchrl_safe_marl.training.replay import build_storage, frame_bytes
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
 EPISODE_SUMS = {
     "reward": "episode_reward",
+    "cost": "episode_cost",
     ("info", "collisions"): "episode_collisions",
     ("info", "distance"): "episode_distance",
 }
@@ -63,7 +64,7 @@ def build_env(
     """The env of ``cfg.env`` with the transforms the run needs.
 
     ``InitTracker`` marks episode starts (OU noise and parameter noise reset on it);
-    ``EpisodeSum`` accumulates each agent's reward, collisions and distance over the
+    ``EpisodeSum`` accumulates each agent's reward, cost, collisions and distance over the
     episode, and ``StepCounter`` its length, for logging. The constraints are computed
     only for a run with a safety layer (or where ``constraints`` asks for them): nothing
     else reads them.

@@ -110,7 +110,8 @@ class Experiment:
         buffer (TensorDictReplayBuffer | None): the replay buffer (off-policy only),
             sized from the env's specs before anything else is built.
         fit (FitReport | None): the learned constraint model's fit, when one was fitted.
-        counters (dict): ``frames`` collected and gradient ``updates`` taken.
+        counters (dict): ``frames`` collected, gradient ``updates`` taken and the summed
+            ``cost`` of every collected frame (the cost paid while learning).
         resumed_from (Path | None): the checkpoint the run continues from (``cfg.resume``;
             for ``resume=auto``, the run directory's newest, or ``None`` when it has none).
     """
@@ -165,7 +166,8 @@ class Experiment:
         )
         with allocation_errors(f"building the networks ({networks})"):
             self.algorithm: Algorithm = algorithm_class(cfg, self.env, safety)
-        self.counters = {"frames": 0, "updates": 0}
+        # cost: every collected frame's cost, summed (the cost paid while learning)
+        self.counters = {"frames": 0, "updates": 0, "cost": 0.0}
         self._collector: BaseCollector | None = None
         self._batches: Iterator[TensorDictBase] | None = None
         self._schedule: PeriodicEvaluation | None = None
@@ -220,12 +222,14 @@ class Experiment:
         collector's policy weights are then refreshed.
         """
         algorithm = self.algorithm
-        frames = batch.numel()
-        self.counters["frames"] += frames
+        self.counters["frames"] += batch.numel()
+        cost = batch.get(("next", "cost"), None)
+        if cost is not None:
+            self.counters["cost"] += cost.sum().item()
         data = algorithm.process_batch(batch)
         if self.buffer is not None:
             self.buffer.extend(data)
-        algorithm.after_collection(frames)
+        algorithm.after_collection(batch)
         stats: dict[str, float] = {}
         if self.ready_to_update():
             steps = 1 if algorithm.on_policy else self.cfg.train.updates_per_batch
@@ -435,6 +439,7 @@ class Experiment:
                         "frames_per_s": (self.counters["frames"] - frames_at_start)
                         / (time.perf_counter() - start),
                         "updates": self.counters["updates"],
+                        "cumulative_cost": self.counters["cost"],
                     }
                     log_scalars(logger, "train", stats, self.counters["frames"])
                     for callback in self.callbacks:

@@ -6,7 +6,10 @@ The reported measures follow seed 003: **episode reward** is the reward summed o
 agents and steps; **distance** is the scenario's per-step distance metric averaged
 over the episode's steps (navigation: Σ over landmarks of the nearest agent's
 distance); **collisions** is the number of (agent, step) pairs in collision, summed
-over the agents of the episode; **success** is the scenario's success flag at the
+over the agents of the episode; **cost_return** is the env's per-agent cost (collisions
+and boundary violations, see the scenarios) summed over agents and steps, the cost
+return of a constrained MDP; **violation** is 1 for an episode with any cost (the
+share of unsafe episodes, as a mean); **success** is the scenario's success flag at the
 episode's last step, averaged over agents; **episodes** is the number of episodes
 the means are over. Where the group holds several teams (chasing with
 ``group_map=all_in_one``), **<team>_episode_reward** is the reward summed over that
@@ -39,11 +42,14 @@ def episode_summaries(
     steps = nxt.get("step_count")[done_mask].squeeze(-1).float()  # [E]
     reward = nxt.get((group, "episode_reward"))[done_mask]  # [E, N, 1]
     collisions = nxt.get((group, "episode_collisions"))[done_mask]
+    cost_return = nxt.get((group, "episode_cost"))[done_mask].sum((-2, -1))  # [E]
     distance = nxt.get((group, "episode_distance"))[done_mask]
     success = nxt.get((group, "info", "success"))[done_mask]  # at the episode's last step
     summaries = {
         "episode_reward": reward.sum((-2, -1)),
         "collisions": collisions.sum((-2, -1)),
+        "cost_return": cost_return,
+        "violation": (cost_return > 0).float(),
         "distance": distance.mean((-2, -1)) / steps,
         "success": success.mean((-2, -1)),
         "length": steps,
@@ -119,8 +125,10 @@ def evaluate(
     max_steps: int,
     teams: Mapping[str, slice] = NO_TEAMS,
 ) -> dict[str, float]:
-    """Mean measures of one deterministic episode per world."""
-    summaries = first_episodes(evaluation_rollout(env, policy, max_steps), group, teams)
-    stats = mean_of(summaries)
+    """Mean measures of one deterministic episode per world (and the safety layer's,
+    where the policy has one)."""
+    rollout = evaluation_rollout(env, policy, max_steps)
+    summaries = first_episodes(rollout, group, teams)
+    stats = {**mean_of(summaries), **safety_stats(rollout, group)}
     stats["episode_reward_std"] = summaries["episode_reward"].std().item()
     return stats

@@ -90,3 +90,31 @@ def plot_learning_curves(
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_tradeoff(
+    points: Mapping[str, Sequence[tuple[float, float]]],
+    path: Path,
+    xlabel: str = "cumulative training cost",
+    ylabel: str = "eval episode reward",
+) -> Path:
+    """One point per run, one colour per setting (e.g. reward against the cost paid
+    while learning), as a PNG.
+
+    Args:
+        points: setting → list over runs of ``(x, y)``.
+        path: where to write the PNG.
+        xlabel, ylabel: the axes' labels.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, runs in points.items():
+        xs, ys = zip(*runs) if runs else ((), ())
+        ax.scatter(xs, ys, label=f"{label} (n={len(runs)})", alpha=0.8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -14,16 +14,19 @@ def gradient_step(
     batch: TensorDictBase,
     max_grad_norm: float | None,
 ) -> dict[str, float]:
-    """Minimise ``loss_actor + loss_value`` on ``batch``, then soft-update the targets (if any).
+    """Minimise the sum of the loss's ``loss_*`` entries on ``batch`` (TorchRL's
+    convention: ``loss_actor``, ``loss_value``, a Lagrangian's ``loss_cost_value``),
+    then soft-update the targets (if any).
 
     Each loss must reach only its own networks (MADDPG's actor loss reads the critic
     through detached parameters, REINFORCE's advantages use a detached baseline);
     the networks of each optimiser are clipped to ``max_grad_norm`` separately.
     """
     losses = loss(batch)
+    terms = {name: value for name, value in losses.items() if name.startswith("loss_")}
     for optimizer in optimizers.values():
         optimizer.zero_grad(set_to_none=True)
-    (losses["loss_actor"] + losses["loss_value"]).backward()
+    sum(terms.values()).backward()
     grad_norms = {}
     for name, optimizer in optimizers.items():
         params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -34,8 +37,4 @@ def gradient_step(
         optimizer.step()
     if target_updater is not None:
         target_updater.step()
-    return {
-        "loss_actor": losses["loss_actor"].item(),
-        "loss_value": losses["loss_value"].item(),
-        **grad_norms,
-    }
+    return {**{name: value.item() for name, value in terms.items()}, **grad_norms}
