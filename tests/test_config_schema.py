@@ -119,7 +119,10 @@ def test_open_groups_take_the_parameters_of_their_kind() -> None:
             ["critic.kind=foo"],
             "critic.kind='foo' is unknown; known: ['centralized', 'independent', 'knn']",
         ),
-        (["algo.name=ppo"], "algo.name='ppo' is unknown; known: ['iddpg', 'maddpg', 'maddpg_lagrangian', 'reinforce']"),
+        (
+            ["algo.name=ppo"],
+            "algo.name='ppo' is unknown; known: ['iddpg', 'maddpg', 'maddpg_lagrangian', 'reinforce']",
+        ),
         (["exploration.kind=boltzmann"], "exploration.kind='boltzmann' is unknown; known: "),
         (["env.scenario=spread"], "env.scenario='spread' is unknown; known: "),
         (
