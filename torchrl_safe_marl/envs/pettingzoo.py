@@ -1,11 +1,15 @@
 """PettingZoo ``ParallelEnv`` over one particle world.
 
 Agents are named after their group and their index in it (``agent_0``, ``agent_1``,
-…; ``pursuer_0``, ``evader_0`` in ``tag``), so that TorchRL's ``PettingZooWrapper``
-groups them as it groups mpe2's agents. Each agent's ``info`` holds its safety cost
-of the step (``"cost"``, a float: :meth:`.Scenario.cost`, 0 at reset), its constraint
-values (``"constraint"``), their analytic jacobian where the scenario has one
-(``"constraint_jacobian"``), and the scenario's per-step metrics; with
+…; ``pursuer_0``, ``evader_0`` in ``tag``; ``speaker_0``, ``listener_0`` in
+``speaker_listener``; ``adversary_0``, ``agent_0`` in ``push``), as mpe2 names them,
+so that TorchRL's ``PettingZooWrapper`` groups them as it groups mpe2's agents. Each
+agent's observation and action spaces are its group's (:mod:`.action_layout`).
+
+Each agent's ``info`` holds its safety cost of the step (``"cost"``, a float:
+:meth:`.Scenario.cost`, 0 at reset), its constraint values (``"constraint"``), their
+analytic jacobian where the scenario has one (``"constraint_jacobian"``, on the
+agent's own action entries), and the scenario's per-step metrics; with
 ``constraints=False`` the constraints are neither computed nor in the infos.
 """
 
@@ -77,6 +81,11 @@ class ParticleParallelEnv(ParallelEnv):
             self.simulator.scenario.groups(), self.simulator.n_agents
         )
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
+        # each agent's group and its rank there
+        self._group_of = {}
+        for group, agents in self.simulator.scenario.groups().items():
+            for rank, index in enumerate(range(self.simulator.n_agents)[agents]):
+                self._group_of[self.possible_agents[index]] = (group, rank)
         self.agents: list[str] = []
         self.simulator.reset()
         self._last = self.simulator.observe(constraints=self.with_constraints)
@@ -87,22 +96,25 @@ class ParticleParallelEnv(ParallelEnv):
 
     @functools.cache  # noqa: B019 - PettingZoo requires the same object
     def observation_space(self, agent: str) -> spaces.Box:
-        size = self._last.observation.shape[-1]
+        size = self._observation_of(self._last, agent).shape[-1]
         return spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
 
     @functools.cache  # noqa: B019 - PettingZoo requires the same object
     def action_space(self, agent: str) -> spaces.Box:
-        low, high = self.simulator.action_bounds
-        return spaces.Box(low, high, shape=(self.simulator.action_dim,), dtype=np.float32)
+        layout = self.simulator.action_layout.layouts[self._group_of[agent][0]]
+        return spaces.Box(
+            layout.low.astype(np.float32), layout.high.astype(np.float32), dtype=np.float32
+        )
 
     @property
     def state_space(self) -> spaces.Box:
-        size = self._last.observation[0].size
+        size = self.state().size
         return spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
 
     def state(self) -> np.ndarray:
-        """All agents' observations concatenated (mpe2's ``state``)."""
-        return self._last.observation[0].reshape(-1).astype(np.float32)
+        """All agents' observations concatenated, in agent order (mpe2's ``state``)."""
+        parts = [self._observation_of(self._last, name) for name in self.possible_agents]
+        return np.concatenate(parts).astype(np.float32)
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
@@ -126,11 +138,10 @@ class ParticleParallelEnv(ParallelEnv):
         action = np.zeros((1, self.simulator.n_agents, self.simulator.action_dim))
         for name, value in actions.items():
             value = np.asarray(value, dtype=np.float64)
-            if value.shape != (self.simulator.action_dim,):
-                raise ValueError(
-                    f"action of {name} has shape {value.shape}; expected ({self.simulator.action_dim},)"
-                )
-            action[0, self._index[name]] = value
+            expected = self.action_space(name).shape
+            if value.shape != expected:
+                raise ValueError(f"action of {name} has shape {value.shape}; expected {expected}")
+            action[0, self._index[name], : expected[0]] = value
         reward, terminated, truncated = self.simulator.step(action)
         self._last = self.simulator.observe(constraints=self.with_constraints)
         observations = self._observations(self._last)
@@ -151,9 +162,18 @@ class ParticleParallelEnv(ParallelEnv):
     def close(self) -> None:
         """Nothing to release: the world is plain arrays."""
 
+    def _observation_of(self, obs: Observation, name: str) -> np.ndarray:
+        """Agent ``name``'s observation, ``[O]`` (of its group's size)."""
+        if isinstance(obs.observation, np.ndarray):
+            return obs.observation[0, self._index[name]]
+        group, rank = self._group_of[name]
+        return obs.observation[group][0, rank]
+
     def _observations(self, obs: Observation) -> dict[str, np.ndarray]:
-        values = obs.observation[0].astype(np.float32)
-        return {name: values[self._index[name]] for name in self.agents}
+        if isinstance(obs.observation, np.ndarray):
+            values = obs.observation[0].astype(np.float32)
+            return {name: values[self._index[name]] for name in self.agents}
+        return {name: self._observation_of(obs, name).astype(np.float32) for name in self.agents}
 
     def _infos(self, obs: Observation) -> dict[str, dict]:
         infos = {}
@@ -164,7 +184,7 @@ class ParticleParallelEnv(ParallelEnv):
             if obs.constraints is not None:
                 info["constraint"] = obs.constraints.value[0, i].astype(np.float32)
                 if obs.constraints.jacobian is not None:
-                    jacobian = obs.constraints.jacobian[0, i]
+                    jacobian = obs.constraints.jacobian[0, i, :, : self.action_space(name).shape[0]]
                     info["constraint_jacobian"] = jacobian.astype(np.float32)
             infos[name] = info
         return infos

@@ -13,22 +13,24 @@ from typing import Any
 
 import numpy as np
 
+from torchrl_safe_marl.envs.action_layout import ACTION_FORMATS, ActionLayout
 from torchrl_safe_marl.envs.scenarios import Constraints, Scenario, make_scenario
 
-ACTION_FORMATS = ("force", "mpe")
+__all__ = ["ACTION_FORMATS", "Observation", "ParticleSimulator"]
 
 
 @dataclass
 class Observation:
     """What the agents and the safety layer see, each ``[B, N, …]``.
 
-    ``constraints`` is ``None`` when they were not asked for
+    ``observation`` is one array, or one per group (group → ``[B, n_g, O_g]``) for a
+    scenario whose groups observe different things. ``constraints`` is ``None`` when they were not asked for
     (:meth:`ParticleSimulator.observe` with ``constraints=False``). ``cost`` ``[B, N]``
     is the scenario's safety cost (:meth:`.Scenario.cost`) of the state the last step
     reached, zero in a world that has not stepped since its reset.
     """
 
-    observation: np.ndarray
+    observation: np.ndarray | dict[str, np.ndarray]
     position: np.ndarray
     velocity: np.ndarray
     constraints: Constraints | None
@@ -49,7 +51,8 @@ class ParticleSimulator:
         action_format: ``"force"`` — a vector in ``[-1, 1]^A`` per agent, the force is
             ``accel · a``; ``"mpe"`` — mpe2's continuous ``2·D + 1`` vector in
             ``[0, 1]`` (no-op, −x, +x, −y, +y, …) whose force is
-            ``accel · (a₂ − a₁, a₄ − a₃, …)``.
+            ``accel · (a₂ − a₁, a₄ − a₃, …)``; agents that speak add their
+            communication values in either format (:mod:`.action_layout`).
         **scenario_kwargs: parameters of the scenario (``n_agents``, …).
     """
 
@@ -66,18 +69,17 @@ class ParticleSimulator:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}")
-        if action_format not in ACTION_FORMATS:
-            raise ValueError(f"unknown action_format {action_format!r}; known: {ACTION_FORMATS}")
         self.scenario = make_scenario(scenario, **scenario_kwargs)
-        if action_format == "mpe" and self.scenario.action_dim != self.scenario.dim_p:
-            raise ValueError(
-                f"action_format='mpe' needs a force action; scenario {self.scenario.name!r} "
-                f"has its own {self.scenario.action_dim}-dim action"
-            )
+        self.action_layout = ActionLayout(self.scenario, action_format)
         self.num_envs = int(num_envs)
         self.max_steps = int(max_steps)
         self.action_format = action_format
         self.world = self.scenario.make_world(self.num_envs)
+        if self.world.dim_c != self.scenario.dim_c:
+            raise ValueError(
+                f"scenario {self.scenario.name!r} has dim_c={self.scenario.dim_c}, "
+                f"its world dim_c={self.world.dim_c}"
+            )
         self.steps = np.zeros(self.num_envs, dtype=np.int64)  # [B] steps in the current episode
         self.rng = np.random.default_rng(seed)
 
@@ -87,13 +89,8 @@ class ParticleSimulator:
 
     @property
     def action_dim(self) -> int:
-        if self.action_format == "mpe":
-            return 2 * self.scenario.dim_p + 1
-        return self.scenario.action_dim
-
-    @property
-    def action_bounds(self) -> tuple[float, float]:
-        return (0.0, 1.0) if self.action_format == "mpe" else (-1.0, 1.0)
+        """Size ``A`` of the joint action's last dim, the largest of any group."""
+        return self.action_layout.dim
 
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
@@ -131,6 +128,7 @@ class ParticleSimulator:
         env_ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
         if env_ids.size:
             self.scenario.reset_world(self.world, env_ids, self.rng)
+            self.world.comm[env_ids] = 0.0  # mpe2 resets state.c to zeros
             self.world.state_changed()
             self.steps[env_ids] = 0
 
@@ -138,7 +136,8 @@ class ParticleSimulator:
         """Advance every world by one step.
 
         Args:
-            action: ``[B, N, A]`` actions; values outside the bounds are clipped.
+            action: ``[B, N, A]`` actions, each group's in its first ``A_g`` entries
+                (:mod:`.action_layout`); values outside the bounds are clipped.
 
         Returns:
             reward ``[B, N]``, terminated ``[B]``, truncated ``[B]``.
@@ -149,15 +148,15 @@ class ParticleSimulator:
         action = np.asarray(action, dtype=np.float64)
         expected = (self.num_envs, self.n_agents, self.action_dim)
         if action.shape != expected:
+            sizes = "" if self.action_layout.uniform else f" (groups: {self.action_layout.sizes})"
             raise ValueError(
-                f"action has shape {action.shape}; expected [num_envs, n_agents, action_dim] = {expected}"
+                f"action has shape {action.shape}; expected [num_envs, n_agents, action_dim] "
+                f"= {expected}{sizes}"
             )
         if not np.isfinite(action).all():
             raise ValueError("action holds NaN or inf values")
-        action = np.clip(action, *self.action_bounds)
-        if self.action_format == "mpe":
-            action = action[..., 2::2] - action[..., 1::2]  # mpe2 SimpleEnv._set_action
-        self.world.step(self.scenario.action_force(self.world, action))
+        movement, communication = self.action_layout.split(action)  # mpe2 SimpleEnv._set_action
+        self.world.step(self.scenario.action_force(self.world, movement), communication)
         self.scenario.after_step(self.world)
         self.steps += 1
         reward = self.scenario.reward(self.world)
@@ -192,14 +191,12 @@ class ParticleSimulator:
     def constraints(self) -> Constraints:
         """The scenario's constraints of the current state, jacobians in the env's action."""
         constraints = self.scenario.constraints(self.world)
-        if constraints.jacobian is not None and self.action_format == "mpe":
-            # ∂u/∂a for u_d = a_{2d+2} − a_{2d+1}: the jacobian in the 2·D+1 action.
-            jacobian = np.zeros((*constraints.jacobian.shape[:-1], self.action_dim))
-            jacobian[..., 2::2] = constraints.jacobian
-            jacobian[..., 1::2] = -constraints.jacobian
-            constraints = Constraints(
-                constraints.value, jacobian, constraints.partner, constraints.force_jacobian
-            )
+        if constraints.jacobian is not None:
+            jacobian = self.action_layout.jacobian(constraints.jacobian)
+            if jacobian is not constraints.jacobian:
+                constraints = Constraints(
+                    constraints.value, jacobian, constraints.partner, constraints.force_jacobian
+                )
         return constraints
 
 

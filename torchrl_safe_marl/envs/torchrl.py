@@ -8,11 +8,11 @@ agents of a group stacked along dim 1, done flags at the root and per group):
 key                                        shape            meaning
 =========================================  ===============  ====================================
 ``(group, "observation")``                 ``[B, n, O]``    local observation
-``(group, "action")``                      ``[B, n, A]``    action in ``[-1, 1]``
+``(group, "action")``                      ``[B, n, A]``    action (bounds: :mod:`.action_layout`)
 ``(group, "reward")``                      ``[B, n, 1]``    reward
 ``(group, "constraint")``                  ``[B, n, K]``    ``c_k(s)``, safe iff ``≤ 0``
 ``(group, "constraint_jacobian")``         ``[B, n, K, A]`` ``∂c_k(s')/∂a`` (analytic scenarios)
-``(group, "constraint_partner")``          ``[B, n, K]``    agent a constraint couples to, or −1
+``(group, "constraint_partner")``          ``[B, n, K]``    agent of the group a constraint couples to, or −1
 ``(group, "position")``, ``"velocity"``    ``[B, n, D]``    agent state
 ``(group, "info", name)``                  ``[B, n, 1]``    metrics: collisions, distance, …
 ``(group, "cost")``                        ``[B, n, 1]``    safety cost: collisions, violations
@@ -32,6 +32,13 @@ there when the env is built with ``constraints=True`` (the default); with
 computed, for runs that do not read them (no safety layer); the cost keys are there
 either way.
 
+Groups may differ in their sizes ``O`` and ``A`` (mpe2's speaker and listener): each
+group's keys have its own, and its action its own bounds, movement then communication
+(:mod:`.action_layout`). The jacobian is zero on the communication entries (the
+safety layer acts on the movement only), and ``constraint_partner`` indexes the
+agents of the group (a partner in another group is −1). ``group_map="all_in_one"``
+needs every agent to have the same sizes.
+
 Episodes that end are reset by TorchRL's usual ``_reset`` mechanism (collectors and
 ``rollout`` do it), one world at a time, leaving the others untouched.
 """
@@ -43,6 +50,7 @@ import functools
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -58,20 +66,26 @@ class ParticleEnv(EnvBase):
 
     Args:
         scenario: scenario name (``"navigation"``, ``"obstacles"``, ``"formation"``,
-            ``"uav"``, ``"tag"``, ``"unicycle"``) or a built scenario.
+            ``"uav"``, ``"tag"``, ``"unicycle"``, ``"speaker_listener"``, ``"push"``) or a
+            built scenario.
         num_envs: number of worlds ``B`` (the env's batch size).
         max_steps: episode length, reported as truncation (25 by default).
         seed: seed of the initial states.
         action_format: ``"force"`` or ``"mpe"``, see :class:`ParticleSimulator`.
         group_map: ``"teams"`` — one group per team of the scenario (``"agents"`` for
             cooperative scenarios; pursuers and evaders in ``"tag"``);
-            ``"all_in_one"`` — every agent in the group ``"agents"``.
+            ``"all_in_one"`` — every agent in the group ``"agents"`` (for scenarios
+            whose agents all have the same observation and action sizes).
         device: torch device of the tensordicts.
         constraints: compute the scenario's constraints every step and publish them
             (``constraint``, ``constraint_partner``, ``constraint_jacobian`` …);
             ``False`` leaves them out of the specs and skips their computation, for
             runs that read none of them (no safety layer, no constraint cost).
         **scenario_kwargs: scenario parameters (``n_agents=5``, ``n_obstacles=…``).
+
+    Raises:
+        ValueError: for ``group_map="all_in_one"`` on a scenario whose groups differ
+            in observation or action size, naming the sizes.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -102,16 +116,32 @@ class ParticleEnv(EnvBase):
         if group_map not in GROUP_MAPS:
             raise ValueError(f"unknown group_map {group_map!r}; known: {GROUP_MAPS}")
         n_agents = self.simulator.n_agents
-        self.group_map = (
-            self.scenario.groups() if group_map == "teams" else {"agents": slice(0, n_agents)}
-        )
+        teams = self.scenario.groups()
+        self.group_map = teams if group_map == "teams" else {"agents": slice(0, n_agents)}
         self.with_constraints = bool(constraints)
         # each group's tensordict batch size [B, n_group]
         self._group_shapes = {
             group: torch.Size([self.num_envs, len(range(n_agents)[agents])])
             for group, agents in self.group_map.items()
         }
-        self._make_specs()
+        # the scenario's groups that make up each of the env's
+        self._teams = {
+            group: list(teams) if group_map != "teams" else [group] for group in self.group_map
+        }
+        sample = self.simulator.observe(constraints=self.with_constraints)
+        self._action_sizes = self._check_group_sizes(sample)
+        # groups whose keys are not plain slices of the agents' arrays: a scenario's own
+        # observation per group, an action shorter than the joint one, a partner index
+        # to relabel
+        whole = range(n_agents)
+        self._own_arrays = {
+            group
+            for group, agents in self.group_map.items()
+            if isinstance(sample.observation, dict)
+            or self._action_sizes[group] < self.simulator.action_dim
+            or range(n_agents)[agents] != whole
+        }
+        self._make_specs(sample)
         self.simulator.reset()
 
     @property
@@ -144,36 +174,66 @@ class ParticleEnv(EnvBase):
         return teams
 
     # ---- specs -----------------------------------------------------------------------
-    def _make_specs(self) -> None:
-        sample = self.simulator.observe(constraints=self.with_constraints)
+    def _check_group_sizes(self, sample: Observation) -> dict[str, int]:
+        """Each group's action size ``A_g``, checked to be one size per group."""
+        layout = self.simulator.action_layout
+        observation = sample.observation
+        sizes = {
+            team: (
+                observation.shape[-1]
+                if isinstance(observation, np.ndarray)
+                else observation[team].shape[-1],
+                layout.sizes[team],
+            )
+            for team in self.scenario.groups()
+        }
+        for teams in self._teams.values():
+            if len({sizes[team] for team in teams}) > 1:
+                observed = {team: sizes[team][0] for team in teams}
+                acting = {team: sizes[team][1] for team in teams}
+                raise ValueError(
+                    f"group_map='all_in_one' needs every agent to have the same observation "
+                    f"and action sizes; scenario {self.scenario.name!r} has observation sizes "
+                    f"{observed} and action sizes {acting}: use group_map='teams'"
+                )
+        return {group: sizes[teams[0]][1] for group, teams in self._teams.items()}
+
+    def _action_spec(self, group: str, shape: torch.Size) -> Bounded:
+        """The group's action spec: its ``A_g`` entries, their bounds (movement, then
+        communication)."""
+        layout = self.simulator.action_layout
+        size = self._action_sizes[group]
+        full_shape = (*shape, size)
+        if layout.uniform:
+            low, high = layout.movement_bounds
+            return Bounded(low, high, shape=full_shape, device=self.device)
+        agents = self.group_map[group]
+        low, high = (
+            torch.as_tensor(bound[agents, :size], dtype=torch.float32).expand(full_shape).clone()
+            for bound in (layout.low, layout.high)
+        )
+        return Bounded(low, high, shape=full_shape, device=self.device)
+
+    def _make_specs(self, sample: Observation) -> None:
         num_envs, device = self.num_envs, self.device
-        low, high = self.simulator.action_bounds
-        action_dim = self.simulator.action_dim
+        agent_arrays = self._agent_arrays(sample)
         observation, action, reward, done = {}, {}, {}, {}
         for group, shape in self._group_shapes.items():
 
             def unbounded(*tail: int, dtype: torch.dtype = torch.float32, shape=shape):
                 return Unbounded(shape=(*shape, *tail), dtype=dtype, device=device)
 
+            arrays = self._group_arrays(group, agent_arrays, sample)
             group_obs = {
-                "observation": unbounded(sample.observation.shape[-1]),
-                "position": unbounded(self.scenario.dim_p),
-                "velocity": unbounded(self.scenario.dim_p),
-                "cost": unbounded(1),
-                "info": Composite(
-                    {name: unbounded(1) for name in sample.info},
-                    shape=shape,
-                    device=device,
-                ),
+                key: unbounded(*value.shape[2:], dtype=_TORCH_DTYPES[dtype])
+                for key, (value, dtype) in arrays.items()
             }
-            if sample.constraints is not None:
-                for key, (value, dtype) in _constraint_entries(sample.constraints).items():
-                    group_obs[key] = unbounded(*value.shape[2:], dtype=_TORCH_DTYPES[dtype])
+            group_obs["info"] = Composite(
+                {name: unbounded(1) for name in sample.info}, shape=shape, device=device
+            )
             observation[group] = Composite(group_obs, shape=shape, device=device)
             action[group] = Composite(
-                {"action": Bounded(low, high, shape=(*shape, action_dim), device=device)},
-                shape=shape,
-                device=device,
+                {"action": self._action_spec(group, shape)}, shape=shape, device=device
             )
             reward[group] = Composite({"reward": unbounded(1)}, shape=shape, device=device)
             done[group] = Composite(
@@ -209,6 +269,9 @@ class ParticleEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         parts = [tensordict.get((group, "action")) for group in self.group_map]
+        action_dim = self.simulator.action_dim
+        if any(part.shape[-1] < action_dim for part in parts):  # each group's first A_g
+            parts = [nn.functional.pad(part, (0, action_dim - part.shape[-1])) for part in parts]
         action = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         reward, terminated, truncated = self.simulator.step(action.numpy(force=True))
         return self._build(self._observe(), reward, terminated, truncated)
@@ -256,19 +319,18 @@ class ParticleEnv(EnvBase):
         source: dict[str, torch.Tensor | TensorDict] = dict(root_flags)
         source["entity_position"] = convert(self.simulator.world.pos[:, self.n_agents :])
         source["cost"] = convert(obs.cost.sum(axis=1, keepdims=True))  # [B, 1]
-        arrays = {
-            "observation": (obs.observation, np.float32),
-            "position": (obs.position, np.float32),
-            "velocity": (obs.velocity, np.float32),
-            "cost": (obs.cost[..., None], np.float32),
-        }
-        if obs.constraints is not None:
-            arrays.update(_constraint_entries(obs.constraints))
+        arrays = self._agent_arrays(obs)
         for group, agents in self.group_map.items():
             shape = self._group_shapes[group]
-            group_td = {
-                key: convert(value[:, agents], dtype) for key, (value, dtype) in arrays.items()
-            }
+            if group in self._own_arrays:
+                group_td = {
+                    key: convert(value, dtype)
+                    for key, (value, dtype) in self._group_arrays(group, arrays, obs).items()
+                }
+            else:
+                group_td = {
+                    key: convert(value[:, agents], dtype) for key, (value, dtype) in arrays.items()
+                }
             info = {name: convert(value[:, agents, None]) for name, value in obs.info.items()}
             group_td["info"] = TensorDict._new_unsafe(info, batch_size=shape, device=device)
             if reward is not None:
@@ -278,6 +340,45 @@ class ParticleEnv(EnvBase):
                 group_td[key] = flag.as_strided((*shape, 1), (1, 0, 1))
             source[group] = TensorDict._new_unsafe(group_td, batch_size=shape, device=device)
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=device)
+
+    @staticmethod
+    def _agent_arrays(obs: Observation) -> dict[str, tuple[np.ndarray, type]]:
+        """The group keys' values for every agent, ``[B, N, …]``, with their dtypes (the
+        observation where it is one array)."""
+        arrays = {
+            "position": (obs.position, np.float32),
+            "velocity": (obs.velocity, np.float32),
+            "cost": (obs.cost[..., None], np.float32),
+        }
+        if isinstance(obs.observation, np.ndarray):
+            arrays["observation"] = (obs.observation, np.float32)
+        if obs.constraints is not None:
+            arrays.update(_constraint_entries(obs.constraints))
+        return arrays
+
+    def _group_arrays(
+        self, group: str, arrays: dict[str, tuple[np.ndarray, type]], obs: Observation
+    ) -> dict[str, tuple[np.ndarray, type]]:
+        """The values of one group's keys, ``[B, n, …]``: the agents' slices of ``arrays``,
+        the group's own observation, the jacobian on its ``A_g`` entries and the partner
+        among its agents."""
+        agents = self.group_map[group]
+        entries = {key: (value[:, agents], dtype) for key, (value, dtype) in arrays.items()}
+        if group not in self._own_arrays:
+            return entries
+        if isinstance(obs.observation, dict):
+            parts = [obs.observation[team] for team in self._teams[group]]
+            observation = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+            entries["observation"] = (observation, np.float32)
+        if "constraint_jacobian" in entries:
+            jacobian, dtype = entries["constraint_jacobian"]
+            entries["constraint_jacobian"] = (jacobian[..., : self._action_sizes[group]], dtype)
+        if "constraint_partner" in entries:
+            span = range(self.n_agents)[agents]
+            partner, dtype = entries["constraint_partner"]
+            inside = (partner >= span.start) & (partner < span.stop)
+            entries["constraint_partner"] = (np.where(inside, partner - span.start, -1), dtype)
+        return entries
 
 
 def _to_cpu_tensor(array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:

@@ -12,8 +12,11 @@ mpe2's ``mpe2/_mpe_utils/core.py`` (itself OpenAI's multi-agent particle env):
 
       p ← p + v·dt ;  v ← v·(1 − damping) ;  v ← v + (f/m)·dt ;  v ← v·min(1, v_max/‖v‖)
 
-Entities ``0 .. n_agents-1`` are the agents (movable); the others are landmarks and
-obstacles (static unless marked movable).
+Entities ``0 .. n_agents-1`` are the agents (movable unless marked static, as mpe2's
+speaker); the others are landmarks and obstacles (static unless marked movable).
+Each agent also has a communication state of ``dim_c`` values (mpe2's ``state.c``),
+what it last said: set by :meth:`World.step` (mpe2 ``World.update_agent_state``),
+zero for agents that do not speak.
 """
 
 from __future__ import annotations
@@ -81,6 +84,7 @@ class World:
         damping: velocity damping per step (mpe2: 0.25).
         contact_force: contact stiffness (mpe2: 1e2).
         contact_margin: softness of the contact (mpe2: 1e-3).
+        dim_c: size of the communication state of each agent (mpe2: ``world.dim_c``).
 
     ``pos`` and ``vel`` are ``[B, E, D]`` arrays laid out batch-last in memory (views
     of ``[E, D, B]`` storage), which makes numpy's loops long on small worlds.
@@ -102,8 +106,10 @@ class World:
     damping: float = 0.25
     contact_force: float = 1e2
     contact_margin: float = 1e-3
+    dim_c: int = 0
     pos: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
     vel: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
+    comm: np.ndarray = field(init=False)  # [B, N, dim_c] what each agent last said
 
     def __post_init__(self) -> None:
         n_entities = len(self.entities.size)
@@ -113,6 +119,7 @@ class World:
         # run along the batch instead of along the 2 or 3 coordinates.
         self.pos = np.zeros((n_entities, self.dim_p, self.num_envs)).transpose(2, 0, 1)
         self.vel = np.zeros((n_entities, self.dim_p, self.num_envs)).transpose(2, 0, 1)
+        self.comm = np.zeros((self.num_envs, self.n_agents, self.dim_c))
         self._movable_idx = np.flatnonzero(self.entities.movable)
         self._movable = as_slice(self._movable_idx)
         # The control forces act on the movable agents: rows of the movable entities.
@@ -191,9 +198,16 @@ class World:
         force[:, self._contact_rows_in_movable] = contact
         return force
 
-    def step(self, agent_force: np.ndarray) -> None:
-        """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``."""
+    def step(self, agent_force: np.ndarray, communication: np.ndarray | None = None) -> None:
+        """Advance every world by ``dt`` under the agents' control forces ``[B, N, D]``.
+
+        ``communication`` ``[B, N, dim_c]``, what each agent says this step (zero for the
+        silent ones), becomes the communication state, as mpe2 copies ``action.c``
+        into ``state.c``; ``None`` leaves it unchanged.
+        """
         self.state_changed()
+        if communication is not None:
+            self.comm[...] = communication
         force = self.contact_forces()  # [B, M, D], a new array
         force[:, self._agents_in_movable] += np.asarray(agent_force)[:, self._movable_agents]
         movable = self._movable

@@ -4,6 +4,11 @@ A scenario describes one task over a batched :class:`~torchrl_safe_marl.envs.wor
 which entities exist, how episodes start, what each agent observes, its reward, its
 safety constraints, its safety cost and the per-step metrics. All methods work on the
 whole batch of ``B`` worlds at once and return arrays whose leading dims are ``[B, N]``.
+
+A scenario's groups (:meth:`Scenario.groups`) may differ in what their agents observe
+and do: :meth:`Scenario.observation` then returns one array per group, and
+:meth:`Scenario.group_actions` says which groups move and which speak on the world's
+communication channel (``dim_c`` values, mpe2's ``world.dim_c``).
 """
 
 from __future__ import annotations
@@ -16,6 +21,23 @@ import numpy as np
 
 from torchrl_safe_marl.envs.actuators import Actuator
 from torchrl_safe_marl.envs.world import EntitySpec, World
+
+
+@dataclass(frozen=True)
+class GroupActions:
+    """What the agents of a group do with their action.
+
+    Args:
+        moves: the agents move: their action starts with the movement part (the
+            scenario's own action, or mpe2's ``2·D + 1`` vector); ``False`` for
+            agents that cannot move (mpe2's ``movable = False``, the speaker).
+        speaks: the agents speak: their action ends with ``dim_c`` communication
+            values, which the world keeps as their communication state for the others
+            to observe (mpe2's ``silent = False``).
+    """
+
+    moves: bool = True
+    speaks: bool = False
 
 
 @dataclass
@@ -53,12 +75,14 @@ class Scenario(ABC):
     Args:
         n_agents: number of controlled agents ``N``.
 
-    The action of every agent is a vector in ``[-1, 1]^A``; by default ``A = D`` and
-    the control force is ``accel · a`` (mpe2's sensitivity 5).
+    The movement action of every agent is a vector in ``[-1, 1]^A``; by default
+    ``A = D`` and the control force is ``accel · a`` (mpe2's sensitivity 5). By
+    default every agent moves and none speaks (``dim_c = 0``).
     """
 
     name: ClassVar[str]
     dim_p: ClassVar[int] = 2
+    dim_c: ClassVar[int] = 0
     accel: float = 5.0
 
     def __init__(self, n_agents: int = 3) -> None:
@@ -69,12 +93,16 @@ class Scenario(ABC):
     # ---- structure ---------------------------------------------------------------
     @property
     def action_dim(self) -> int:
-        """Size ``A`` of each agent's action."""
+        """Size ``A`` of a moving agent's movement action."""
         return self.dim_p
 
     def groups(self) -> dict[str, slice]:
         """Agent groups (name → slice of agent indices), in agent order."""
         return {"agents": slice(0, self.n_agents)}
+
+    def group_actions(self) -> dict[str, GroupActions]:
+        """What each group's agents do (:class:`GroupActions`), by default move only."""
+        return dict.fromkeys(self.groups(), GroupActions())
 
     @abstractmethod
     def make_world(self, num_envs: int) -> World:
@@ -116,8 +144,12 @@ class Scenario(ABC):
 
     # ---- per-step outputs ------------------------------------------------------------
     @abstractmethod
-    def observation(self, world: World) -> np.ndarray:
-        """Local observation of each agent, ``[B, N, O]``."""
+    def observation(self, world: World) -> np.ndarray | dict[str, np.ndarray]:
+        """Local observation of each agent, ``[B, N, O]``.
+
+        A scenario whose groups observe different things returns one array per group
+        instead, group name → ``[B, n_g, O_g]``, for every group of :meth:`groups`.
+        """
 
     @abstractmethod
     def reward(self, world: World) -> np.ndarray:
