@@ -24,7 +24,7 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 def _keys(env) -> list:
     """What MADDPG stores of a frame of ``env``."""
-    return MADDPG.replay_keys(builders.agents_of(env))
+    return MADDPG.replay_keys(builders.groups_of(env))
 
 
 def _filled_buffer(overrides: list[str], frames: int = 60):

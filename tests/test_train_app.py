@@ -299,7 +299,7 @@ def test_replay_buffer_stores_the_action_named_by_algo_critic_action(
 ) -> None:
     env, rollout = _rollout_through_the_layer()
     assert rollout["agents", "safety", "intervened"].any()
-    keys = MADDPG.replay_keys(builders.agents_of(env))
+    keys = MADDPG.replay_keys(builders.groups_of(env))
     transitions = _stored(env, rollout, f"algo.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -144,7 +144,12 @@ def with_random_team(policy: Policy, env: EnvBase, group: str, team: slice) -> P
     return act
 
 
-def save_gif(rollout: TensorDictBase, env: EnvBase, group: str, path: Path) -> Path:
+def agent_positions(rollout: TensorDictBase, groups: Iterable[str]) -> torch.Tensor:
+    """Every group's agent positions of a rollout, in agent order, ``[B, T, N, D]``."""
+    return torch.cat([rollout["next", group, "position"] for group in groups], -2)
+
+
+def save_gif(rollout: TensorDictBase, env: EnvBase, groups: Iterable[str], path: Path) -> Path:
     """Animation of the first world's first episode (needs imageio, ``pip install .[gif]``)."""
     import imageio.v2 as imageio
 
@@ -152,7 +157,7 @@ def save_gif(rollout: TensorDictBase, env: EnvBase, group: str, path: Path) -> P
     scenario = builders.base_env(env).scenario
     done = rollout["next", "done"][0].squeeze(-1)
     length = int(done.nonzero()[0]) + 1
-    agents = rollout["next", group, "position"][0, :length].numpy()  # [T, N, D]
+    agents = agent_positions(rollout, groups)[0, :length].numpy()  # [T, N, D]
     entities = rollout["entity_position"][0, 0].numpy()  # [M, D]
     extent = (
         max(
@@ -225,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         ) from None
     torch.manual_seed(options.seed)
     algorithm, env = experiment.algorithm, experiment.eval_env
-    group, teams = algorithm.agents.group, algorithm.agents.teams
+    groups = algorithm.teams
     actor, safety = algorithm.actor, algorithm.safety
     if options.actor == "target":
         actor.load_state_dict(target_actor_state(state, cfg.algo.name))
@@ -242,29 +247,32 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "checkpoint": actor if safety is None else TensorDictSequential(actor, safety),
         "random": random_policy(env),
     }
-    for team, members in teams.items():
-        policies[f"checkpoint, random {team}"] = with_random_team(
-            policies["checkpoint"], env, group, members
-        )
+    for group, teams in groups.items():
+        opponents = {**teams, **({group: slice(None)} if len(groups) > 1 else {})}
+        for team, members in opponents.items():
+            policies[f"checkpoint, random {team}"] = with_random_team(
+                policies["checkpoint"], env, group, members
+            )
     if cfg.env.scenario == "navigation":
         policies["scripted"] = NavigationController(
-            cfg.env.get("n_landmarks") or cfg.env.n_agents, group=group
+            cfg.env.get("n_landmarks") or cfg.env.n_agents, group=algorithm.agents.group
         )
     results, rollouts = {}, {}
     for name, candidate in policies.items():
         env.set_seed(options.seed)
         rollouts[name] = evaluation_rollout(env, candidate, max_steps)
-        summaries = first_episodes(rollouts[name], group, teams)
+        summaries = first_episodes(rollouts[name], groups)
         results[name] = {
             **mean_of(summaries),
             "episode_reward_std": summaries["episode_reward"].std().item(),
-            **safety_stats(rollouts[name], group),
+            **safety_stats(rollouts[name], groups),
         }
 
     metrics = [
         "episode_reward",
         "episode_reward_std",
-        *(f"{team}_episode_reward" for team in teams),
+        *(f"{group}_episode_reward" for group in groups if len(groups) > 1),
+        *(f"{team}_episode_reward" for teams in groups.values() for team in teams),
         "collisions",
         "cost_return",
         "violation",
@@ -288,12 +296,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     rollout = rollouts["checkpoint"]
     base = builders.base_env(env)
     radii = base.simulator.world.entities.size
-    rewards = rollout["next", group, "reward"].sum((-2, -1))  # [B, T]
+    rewards = sum(rollout["next", group, "reward"].sum((-2, -1)) for group in groups)  # [B, T]
+    positions = agent_positions(rollout, groups)
     done = rollout["next", "done"].squeeze(-1)
     for index in range(min(options.plots, options.episodes)):
         length = int(done[index].nonzero()[0]) + 1
         path = plot_trajectories(
-            rollout["next", group, "position"][index, :length].numpy(),
+            positions[index, :length].numpy(),
             rollout["entity_position"][index, 0].numpy(),
             out / f"trajectory_{index}.png",
             agent_radius=float(radii[0]),
@@ -302,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         )
         print(f"trajectory plot: {path}")
     if options.gif:
-        print(f"animation:       {save_gif(rollout, env, group, out / 'episode_0.gif')}")
+        print(f"animation:       {save_gif(rollout, env, groups, out / 'episode_0.gif')}")
     return results
 
 

@@ -23,7 +23,8 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_safe_marl.objectives import TargetUpdates
 from torchrl_safe_marl.safety import SafetyLayer
-from torchrl_safe_marl.training.builders import Agents, agents_of
+from torchrl_safe_marl.training.builders import Agents, groups_of
+from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.update import gradient_step
 
 
@@ -41,6 +42,7 @@ class Algorithm(ABC):
     """
 
     on_policy: ClassVar[bool] = False  # True: the update consumes the collected batch itself
+    several_groups: ClassVar[bool] = False  # True: it trains envs with several agent groups
 
     actor: TensorDictModuleBase
     loss: LossModule
@@ -51,8 +53,25 @@ class Algorithm(ABC):
 
     def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
         self.cfg = cfg
-        self.agents: Agents = agents_of(env)
+        self.groups: dict[str, Agents] = groups_of(env)
+        if len(self.groups) > 1 and not self.several_groups:
+            raise ConfigError(
+                f"algo={cfg.algo.name} trains one group of agents; env {cfg.env.scenario} has "
+                f"the groups {list(self.groups)}: set env.group_map=all_in_one where their "
+                "sizes agree, or use algo=maddpg"
+            )
         self.safety = safety
+
+    @property
+    def teams(self) -> dict[str, dict[str, slice]]:
+        """Each group's teams (team → slice of the group's agents), what the metrics
+        report each group's and each team's reward by."""
+        return {group: agents.teams for group, agents in self.groups.items()}
+
+    @property
+    def agents(self) -> Agents:
+        """The group of agents, for an algorithm of one group (the first group otherwise)."""
+        return next(iter(self.groups.values()))
 
     @property
     def random_warmup(self) -> bool:
@@ -65,13 +84,13 @@ class Algorithm(ABC):
 
     @classmethod
     @abstractmethod
-    def replay_keys(cls, agents: Agents) -> list:
+    def replay_keys(cls, groups: dict[str, Agents]) -> list:
         """The entries of a transition that :meth:`update` reads: what a stored frame holds
         (a class method, so that the replay storage is sized before anything is built)."""
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The transitions of a collected ``[B, T]`` batch as the update reads them."""
-        return batch.select(*self.replay_keys(self.agents))
+        return batch.select(*self.replay_keys(self.groups))
 
     def update(self, data: TensorDictBase) -> dict[str, float]:
         """One gradient step on ``data`` (a replay sample, or the batch when on-policy)."""

@@ -20,7 +20,12 @@ from torchrl.objectives import LossModule, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
 from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic, make_exploration
-from torchrl_safe_marl.objectives import FusedSoftUpdate, MADDPGLoss, TargetUpdates
+from torchrl_safe_marl.objectives import (
+    FusedSoftUpdate,
+    MADDPGLoss,
+    MultiGroupMADDPGLoss,
+    TargetUpdates,
+)
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents
 from torchrl_safe_marl.training.config import config_section
@@ -30,36 +35,51 @@ CRITIC_ACTIONS = ("executed", "proposed")
 
 
 class MADDPG(Algorithm):
-    """Off-policy actor-critic on a replay buffer (see the module docstring)."""
+    """Off-policy actor-critic on a replay buffer (see the module docstring).
+
+    With several groups of agents (speaker and listener; adversaries and good agents)
+    every group has its actors, exploration and critics, the centralized critic of
+    each group sees all groups' observations and actions, and one
+    :class:`~torchrl_safe_marl.objectives.MultiGroupMADDPGLoss` trains them together
+    (cooperative and competitive groups alike, each on its own reward).
+    """
+
+    several_groups = True
 
     def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
         super().__init__(cfg, env, safety)
-        agents = self.agents
-        action_spec = env.full_action_spec[agents.group, "action"]
         exploration = cfg.exploration
-        with config_section("algo"):
-            self.actor = make_actor(
-                agents.observation_dim,
-                agents.action_dim,
-                agents.n_agents,
-                group=agents.group,
-                share_params=cfg.algo.share_params,
-                num_cells=list(cfg.algo.num_cells),
-                layer_norm=exploration_class(exploration.kind).needs_layer_norm,
-                action_spec=action_spec,
-                write_preactivation=cfg.algo.policy_reg_coef > 0,
-                device=cfg.device,
-            )
-        with config_section("exploration"):
-            self.exploration = make_exploration(
-                exploration.kind,
-                self.actor,
-                action_spec,
-                action_key=(agents.group, "action"),
-                **{key: value for key, value in exploration.items() if key != "kind"},
-            )
+        self.actors: dict[str, TensorDictModuleBase] = {}
+        self.explorations: dict[str, TensorDictModuleBase] = {}
+        for group, agents in self.groups.items():
+            action_spec = env.full_action_spec[group, "action"]
+            with config_section("algo"):
+                self.actors[group] = make_actor(
+                    agents.observation_dim,
+                    agents.action_dim,
+                    agents.n_agents,
+                    group=group,
+                    share_params=cfg.algo.share_params,
+                    num_cells=list(cfg.algo.num_cells),
+                    layer_norm=exploration_class(exploration.kind).needs_layer_norm,
+                    action_spec=action_spec,
+                    write_preactivation=cfg.algo.policy_reg_coef > 0,
+                    device=cfg.device,
+                )
+            with config_section("exploration"):
+                self.explorations[group] = make_exploration(
+                    exploration.kind,
+                    self.actors[group],
+                    action_spec,
+                    action_key=(group, "action"),
+                    **{key: value for key, value in exploration.items() if key != "kind"},
+                )
+        actors = list(self.actors.values())
+        # one group: the actor itself (the module the checkpoints of one group hold)
+        self.actor = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
         layer = [] if safety is None else [safety]
-        self.collection_policy = TensorDictSequential(self.actor, self.exploration, *layer)
+        noisy = [m for group in self.groups for m in (self.actors[group], self.explorations[group])]
+        self.collection_policy = TensorDictSequential(*noisy, *layer)
         self.evaluation_policy = (
             self.actor if safety is None else TensorDictSequential(self.actor, safety)
         )
@@ -72,32 +92,65 @@ class MADDPG(Algorithm):
         self.critic_action = cfg.algo.get("critic_action", "executed")
         self.correction_penalty = cfg.algo.get("correction_penalty", 0.0)
 
+    @property
+    def exploration(self) -> TensorDictModuleBase:
+        """The exploration module of the (first) group."""
+        return next(iter(self.explorations.values()))
+
     def build_loss(self, cfg: DictConfig, env: EnvBase) -> LossModule:
-        """MADDPG's loss on :attr:`actor` and a critic of ``cfg.critic``."""
-        return MADDPGLoss(
-            self.actor,
-            self.build_critic(cfg, env),
-            group=self.agents.group,
-            others_actions=cfg.algo.others_actions,
-            policy_reg_coef=cfg.algo.policy_reg_coef,
-        )
+        """MADDPG's loss on the actors and critics of ``cfg.critic``: one
+        :class:`MADDPGLoss`, or one per group in a :class:`MultiGroupMADDPGLoss`."""
+        losses = {
+            group: MADDPGLoss(
+                self.actors[group],
+                self.build_critic(cfg, env, group),
+                group=group,
+                others_actions=cfg.algo.others_actions,
+                policy_reg_coef=cfg.algo.policy_reg_coef,
+            )
+            for group in self.groups
+        }
+        return losses[self.agents.group] if len(losses) == 1 else MultiGroupMADDPGLoss(losses)
 
     def build_target_updater(self, cfg: DictConfig) -> FusedSoftUpdate | TargetUpdates:
         """Soft updates (rate ``cfg.algo.tau``) of the loss's target networks."""
+        if isinstance(self.loss, MultiGroupMADDPGLoss):
+            losses = self.loss.group_losses.values()
+            return TargetUpdates(*(FusedSoftUpdate(loss, tau=cfg.algo.tau) for loss in losses))
         return FusedSoftUpdate(self.loss, tau=cfg.algo.tau)
 
     def build_optimizers(self, cfg: DictConfig) -> dict[str, torch.optim.Optimizer]:
-        """One Adam each for the actors and the critics (fused: one kernel a network)."""
-        return {
-            "actor": fused_adam(self.loss.actor_network_params, cfg.algo.lr_actor),
-            "critic": fused_adam(self.loss.value_network_params, cfg.algo.lr_critic),
-        }
+        """One Adam each for the actors and the critics (of each group, when several;
+        fused: one kernel a network)."""
+        if not isinstance(self.loss, MultiGroupMADDPGLoss):
+            return {
+                "actor": fused_adam(self.loss.actor_network_params, cfg.algo.lr_actor),
+                "critic": fused_adam(self.loss.value_network_params, cfg.algo.lr_critic),
+            }
+        optimizers = {}
+        for group, loss in self.loss.group_losses.items():
+            optimizers[f"actor_{group}"] = fused_adam(loss.actor_network_params, cfg.algo.lr_actor)
+            optimizers[f"critic_{group}"] = fused_adam(
+                loss.value_network_params, cfg.algo.lr_critic
+            )
+        return optimizers
 
-    def build_critic(self, cfg: DictConfig, env: EnvBase) -> TensorDictModuleBase:
-        """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)."""
-        agents = self.agents
+    def build_critic(
+        self, cfg: DictConfig, env: EnvBase, group: str | None = None
+    ) -> TensorDictModuleBase:
+        """The critic of ``cfg.critic`` (centralized, independent or k-nearest-neighbour)
+        of ``group`` (the only one by default); a centralized critic also sees the
+        other groups."""
+        agents = self.groups[group] if group is not None else self.agents
         params = {key: value for key, value in cfg.critic.items() if key != "kind"}
         params["num_cells"] = list(params["num_cells"])
+        others = {
+            name: (other.n_agents, other.observation_dim, other.action_dim)
+            for name, other in self.groups.items()
+            if name != agents.group
+        }
+        if others and cfg.critic.kind == "centralized":
+            params["context_groups"] = others
         with config_section("critic"):
             return make_critic(
                 cfg.critic.kind,
@@ -110,20 +163,22 @@ class MADDPG(Algorithm):
             )
 
     @classmethod
-    def replay_keys(cls, agents: Agents) -> list:
-        """Observation, action (and positions for the KNN critic), reward and done flags.
+    def replay_keys(cls, groups: dict[str, Agents]) -> list:
+        """Observation, action (and positions for the KNN critic), reward and done flags
+        of every group.
 
         Constraint jacobians, metrics and exploration state make up most of a
         collected frame and are not read by the update, so they are not stored.
         """
-        group = agents.group
-        step = [(group, "observation"), (group, "action")]
-        if agents.has_position:
-            step.append((group, "position"))
-        nxt = [("next", key) for key in step if key[1] != "action"]
-        nxt += [("next", group, key) for key in ("reward", "done", "terminated")]
-        nxt += [("next", "done"), ("next", "terminated")]
-        return step + nxt
+        step, nxt = [], []
+        for group, agents in groups.items():
+            own = [(group, "observation"), (group, "action")]
+            if agents.has_position:
+                own.append((group, "position"))
+            step += own
+            nxt += [("next", key) for key in own if key[1] != "action"]
+            nxt += [("next", group, key) for key in ("reward", "done", "terminated")]
+        return step + nxt + [("next", "done"), ("next", "terminated")]
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The stored transitions, flattened, with the action the critic learns Q of.
@@ -141,24 +196,29 @@ class MADDPG(Algorithm):
         reward stays the env's): a proposal the layer has to move costs, so the
         policy learns to propose safe actions itself.
         """
-        group = self.agents.group
-        transitions = batch.select(*self.replay_keys(self.agents))
-        if self.critic_action == "proposed" and (group, "action_raw") in batch.keys(True):
-            transitions.set((group, "action"), batch.get((group, "action_raw")))
-        correction = batch.get((group, "safety", "correction"), None)
-        if self.correction_penalty and correction is not None:
-            reward = ("next", group, "reward")
-            transitions.set(reward, transitions.get(reward) - self.correction_penalty * correction)
+        transitions = batch.select(*self.replay_keys(self.groups))
+        keys = batch.keys(True)
+        for group in self.groups:
+            if self.critic_action == "proposed" and (group, "action_raw") in keys:
+                transitions.set((group, "action"), batch.get((group, "action_raw")))
+            correction = batch.get((group, "safety", "correction"), None)
+            if self.correction_penalty and correction is not None:
+                reward = ("next", group, "reward")
+                penalized = transitions.get(reward) - self.correction_penalty * correction
+                transitions.set(reward, penalized)
         return transitions.reshape(-1)
 
     def after_collection(self, batch: TensorDictBase) -> None:
-        self.exploration.step(batch.numel())
+        for exploration in self.explorations.values():
+            exploration.step(batch.numel())
 
     def after_updates(self, buffer: ReplayBuffer | None) -> None:
-        self.exploration.after_update(buffer)
+        for exploration in self.explorations.values():
+            exploration.after_update(buffer)
 
     def round_stats(self, batch: TensorDictBase) -> dict[str, float]:
-        return {"sigma": float(self.exploration.sigma)}
+        sigmas = [float(exploration.sigma) for exploration in self.explorations.values()]
+        return {"sigma": sum(sigmas) / len(sigmas)}
 
 
 def fused_adam(params: TensorDictParams, lr: float) -> torch.optim.Adam:

@@ -34,6 +34,8 @@ from torchrl_safe_marl.training.config import config_section
 class MADDPGLagrangian(MADDPG):
     """MADDPG under a cost constraint by Lagrangian relaxation (see the module docstring)."""
 
+    several_groups = False
+
     def build_loss(self, cfg: DictConfig, env: EnvBase) -> LossModule:
         with config_section("algo.lagrangian"):
             self.multiplier = LagrangeMultiplier(
@@ -62,9 +64,9 @@ class MADDPGLagrangian(MADDPG):
         }
 
     @classmethod
-    def replay_keys(cls, agents: Agents) -> list:
+    def replay_keys(cls, groups: dict[str, Agents]) -> list:
         """MADDPG's keys and the per-agent cost of the transition."""
-        return [*super().replay_keys(agents), ("next", agents.group, "cost")]
+        return [*super().replay_keys(groups), *(("next", group, "cost") for group in groups)]
 
     def after_collection(self, batch: TensorDictBase) -> None:
         """Anneal the noise, and move λ by the mean cost return of the episodes that ended."""

@@ -85,7 +85,7 @@ class Reinforce(Algorithm):
         }
 
     @classmethod
-    def replay_keys(cls, agents: Agents) -> list:
+    def replay_keys(cls, groups: dict[str, Agents]) -> list:
         return []  # nothing is stored: the update reads the whole collected batch
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:

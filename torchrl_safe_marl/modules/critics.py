@@ -85,6 +85,8 @@ class _MultiAgentCritic(TensorDictModuleBase):
     of the checkpoints are written once. Arguments: as in :class:`CentralizedCritic`.
     """
 
+    sees_other_groups = False  # whether the critic reads other groups (context_groups)
+
     def __init__(
         self,
         n_agent_inputs: int,
@@ -100,8 +102,15 @@ class _MultiAgentCritic(TensorDictModuleBase):
         own_action_key: str = "own_action",
         value_key: str = "state_action_value",
         device: torch.device | str | None = None,
+        context_groups: dict[str, tuple[int, int, int]] | None = None,
     ) -> None:
         super().__init__()
+        if context_groups and not self.sees_other_groups:
+            raise ValueError(
+                f"{type(self).__name__} does not see other groups; context_groups "
+                f"{list(context_groups)} is for the centralized critic"
+            )
+        self.context_groups = dict(context_groups or {})
         self.n_agents = n_agents
         self.observation_key = (group, observation_key)
         self.action_key = (group, action_key)
@@ -187,6 +196,12 @@ class CentralizedCritic(_MultiAgentCritic):
     critic's inputs; with ``share_params=True`` it is what lets one network serve
     every agent of a homogeneous team, each seeing the world from its own seat.
 
+    With several groups of agents (speaker and listener, adversaries and good agents)
+    the critic of one group sees every group (Lowe et al.: :math:`x` holds all
+    observations, :math:`a` all actions): ``context_groups`` names the other groups and
+    their sizes, and their observations and actions, flattened in the order given, are
+    appended to every row.
+
     Args:
         n_agent_inputs (int): observation size ``O`` of one agent.
         n_agent_actions (int): action size ``A`` of one agent.
@@ -202,6 +217,9 @@ class CentralizedCritic(_MultiAgentCritic):
             the keys under ``group``. Default to ``"observation"``, ``"action"``,
             ``"own_action"`` and ``"state_action_value"``.
         device (torch.device, optional): where to build the parameters.
+        context_groups (dict, optional): the other groups the critic sees, group →
+            ``(n_agents, observation size, action size)``; read under the same leaf
+            names as this group's. Defaults to none.
 
     Examples:
         >>> import torch
@@ -215,8 +233,26 @@ class CentralizedCritic(_MultiAgentCritic):
         torch.Size([4, 3, 1])
     """
 
+    sees_other_groups = True
+
     def _in_features(self, pair_features: int) -> int:
-        return self.n_agents * pair_features  # every agent's (o_j, a_j)
+        context = sum(n * (obs + act) for n, obs, act in self.context_groups.values())
+        return self.n_agents * pair_features + context  # every agent's (o_j, a_j)
+
+    def _extra_in_keys(self) -> list[NestedKey]:
+        leaves = (self.observation_key[-1], self.action_key[-1])
+        return [(group, leaf) for group in self.context_groups for leaf in leaves]
+
+    def _context(self, tensordict: TensorDictBase, rows: torch.Tensor) -> torch.Tensor | None:
+        """The other groups' observations and actions, flattened, for every row ``[*, N, F]``."""
+        if not self.context_groups:
+            return None
+        parts = [tensordict.get(key).flatten(-2) for key in self._extra_in_keys()]
+        context = torch.cat(parts, -1).unsqueeze(-2)  # [*, 1, F]
+        extra = rows.ndim - context.ndim
+        if extra > 0:  # rows of several joint actions [*, S, N, R]
+            context = context.reshape(*context.shape[:-2], *((1,) * extra), *context.shape[-2:])
+        return context.expand(*rows.shape[:-1], context.shape[-1])
 
     @functools.cached_property
     def ego_order(self) -> torch.Tensor:
@@ -234,6 +270,9 @@ class CentralizedCritic(_MultiAgentCritic):
             rows = torch.cat(
                 [rows[..., :n_obs], own_action, rows[..., n_obs + own_action.shape[-1] :]], -1
             )
+        context = self._context(tensordict, rows)
+        if context is not None:
+            rows = torch.cat([rows, context], -1)
         return self.net(rows)  # [*, N, 1]
 
 

@@ -3,6 +3,7 @@
 from torchrl_safe_marl.objectives.lagrange_multiplier import UPDATE_RULES, LagrangeMultiplier
 from torchrl_safe_marl.objectives.maddpg import MADDPGLoss
 from torchrl_safe_marl.objectives.maddpg_lagrangian import MADDPGLagrangianLoss
+from torchrl_safe_marl.objectives.multi_group_maddpg import MultiGroupMADDPGLoss
 from torchrl_safe_marl.objectives.soft_update import FusedSoftUpdate, TargetUpdates
 
 __all__ = [
@@ -11,5 +12,6 @@ __all__ = [
     "LagrangeMultiplier",
     "MADDPGLagrangianLoss",
     "MADDPGLoss",
+    "MultiGroupMADDPGLoss",
     "TargetUpdates",
 ]

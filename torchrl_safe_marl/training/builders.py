@@ -77,9 +77,13 @@ def build_env(
     overrides["constraints"] = bool(constraints)
     with config_section("env"):
         env = make_env(OmegaConf.to_container(cfg.env, resolve=True), **overrides)
-    group = agents_of(env).group
-    sources = [(group, *((key,) if isinstance(key, str) else key)) for key in EPISODE_SUMS]
-    totals = [(group, total) for total in EPISODE_SUMS.values()]
+    groups = list(base_env(env).group_map)
+    sources = [
+        (group, *((key,) if isinstance(key, str) else key))
+        for group in groups
+        for key in EPISODE_SUMS
+    ]
+    totals = [(group, total) for group in groups for total in EPISODE_SUMS.values()]
     return TransformedEnv(
         env,
         Compose(
@@ -90,25 +94,34 @@ def build_env(
     )
 
 
+def groups_of(env: EnvBase) -> dict[str, Agents]:
+    """Every agent group of ``env`` and its sizes, in the env's group order."""
+    base = base_env(env)
+    groups = {}
+    for group in base.group_map:
+        observation = env.observation_spec[group, "observation"]
+        action = env.full_action_spec[group, "action"]
+        teams = base.teams_of(group)
+        groups[group] = Agents(
+            group=group,
+            n_agents=observation.shape[-2],
+            observation_dim=observation.shape[-1],
+            action_dim=action.shape[-1],
+            has_position=(group, "position") in env.observation_spec.keys(True),
+            teams=teams if len(teams) > 1 else {},
+        )
+    return groups
+
+
 def agents_of(env: EnvBase) -> Agents:
-    """The single agent group of ``env`` and its sizes."""
-    groups = list(base_env(env).group_map)
+    """The single agent group of ``env`` and its sizes, for what needs one group."""
+    groups = groups_of(env)
     if len(groups) != 1:
         raise ValueError(
-            f"training needs one group of agents, the env has {groups}; set env.group_map=all_in_one"
+            f"this needs one group of agents, the env has {list(groups)}; set "
+            "env.group_map=all_in_one where the groups' sizes agree"
         )
-    group = groups[0]
-    observation = env.observation_spec[group, "observation"]
-    action = env.full_action_spec[group, "action"]
-    teams = base_env(env).teams_of(group)
-    return Agents(
-        group=group,
-        n_agents=observation.shape[-2],
-        observation_dim=observation.shape[-1],
-        action_dim=action.shape[-1],
-        has_position=(group, "position") in env.observation_spec.keys(True),
-        teams=teams if len(teams) > 1 else {},
-    )
+    return next(iter(groups.values()))
 
 
 SAFETY_MODELS = ("analytic", "learned")

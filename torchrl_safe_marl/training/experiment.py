@@ -148,7 +148,7 @@ class Experiment:
             clear_stale_memmap(Path(cfg.buffer.scratch_dir))
         if training and not algorithm_class.on_policy:
             # sized before anything else is built: a buffer.size that cannot fit fails here
-            keys = algorithm_class.replay_keys(builders.agents_of(self.env))
+            keys = algorithm_class.replay_keys(builders.groups_of(self.env))
             self.buffer = builders.build_replay_buffer(cfg, self.env, keys)
         self.fit: FitReport | None = None
         safety = None
@@ -243,13 +243,11 @@ class Experiment:
 
     def evaluate(self) -> dict[str, float]:
         """The deterministic evaluation policy on the evaluation env: mean episode metrics."""
-        agents = self.algorithm.agents
         return evaluate(
             self.eval_env,
             self.algorithm.evaluation_policy,
-            agents.group,
+            self.algorithm.teams,
             self.cfg.env.max_steps,
-            agents.teams,
         )
 
     # ------------------------------------------------------------- state and files
@@ -386,7 +384,7 @@ class Experiment:
             ConfigError: one line, when an allocation fails (naming the sizes).
             CheckpointError: one line, when a checkpoint cannot be written.
         """
-        cfg, group, teams = self.cfg, self.algorithm.agents.group, self.algorithm.agents.teams
+        cfg, groups = self.cfg, self.algorithm.teams
         logger = build_logger(cfg, self.run_dir)
         if self.fit is not None:
             print(
@@ -429,8 +427,8 @@ class Experiment:
                 for batch in collector:
                     train_stats = self.train_round(batch)
                     episodes = {
-                        **mean_of(completed_episodes(batch, group, teams)),
-                        **safety_stats(batch, group),
+                        **mean_of(completed_episodes(batch, groups)),
+                        **safety_stats(batch, groups),
                     }
                     stats = {
                         **episodes,

@@ -14,7 +14,9 @@ episode's last step, averaged over agents; **episodes** is the number of episode
 the means are over. Where the group holds several teams (chasing with
 ``group_map=all_in_one``), **<team>_episode_reward** is the reward summed over that
 team's agents and steps, since the sum over both teams of a game mixes the pursuers'
-gain with the evaders' loss.
+gain with the evaders' loss; with several groups of agents (speaker and listener,
+adversaries and good agents) the measures are over every agent of every group and
+**<group>_episode_reward** is each group's.
 """
 
 from __future__ import annotations
@@ -28,39 +30,60 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 NO_TEAMS: Mapping[str, slice] = MappingProxyType({})
+# the groups of agents measured, each with its teams (team → slice of the group's agents)
+Groups = Mapping[str, Mapping[str, slice]]
+
+
+def as_groups(group: str | Groups, teams: Mapping[str, slice] = NO_TEAMS) -> Groups:
+    """``group`` as a mapping group → teams (one group named by a string has ``teams``)."""
+    return {group: teams} if isinstance(group, str) else group
 
 
 def episode_summaries(
-    td: TensorDictBase, group: str, done_mask: torch.Tensor, teams: Mapping[str, slice] = NO_TEAMS
+    td: TensorDictBase,
+    group: str | Groups,
+    done_mask: torch.Tensor,
+    teams: Mapping[str, slice] = NO_TEAMS,
 ) -> dict[str, torch.Tensor]:
     """Per-episode measures at the steps ``done_mask`` where episodes end, each ``[E]``.
 
-    ``teams`` (team → slice of the group's agent axis, e.g. ``Agents.teams``) adds each
-    team's episode reward.
+    ``group`` is a group of agents, or several (group → its teams): the measures are
+    then over every agent of every group, and each group's episode reward is added as
+    ``<group>_episode_reward``. ``teams`` (team → slice of the group's agent axis, e.g.
+    ``Agents.teams``) adds each team's episode reward.
     """
+    groups = as_groups(group, teams)
     nxt = td.get("next")
     steps = nxt.get("step_count")[done_mask].squeeze(-1).float()  # [E]
-    reward = nxt.get((group, "episode_reward"))[done_mask]  # [E, N, 1]
-    collisions = nxt.get((group, "episode_collisions"))[done_mask]
-    cost_return = nxt.get((group, "episode_cost"))[done_mask].sum((-2, -1))  # [E]
-    distance = nxt.get((group, "episode_distance"))[done_mask]
-    success = nxt.get((group, "info", "success"))[done_mask]  # at the episode's last step
+
+    def per_agent(*key: str) -> dict[str, torch.Tensor]:  # group → [E, n_g, 1]
+        return {g: nxt.get((g, *key))[done_mask] for g in groups}
+
+    reward = per_agent("episode_reward")
+    cost_return = sum(value.sum((-2, -1)) for value in per_agent("episode_cost").values())
+    distance = torch.cat(list(per_agent("episode_distance").values()), -2)
+    success = torch.cat(list(per_agent("info", "success").values()), -2)  # at the last step
     summaries = {
-        "episode_reward": reward.sum((-2, -1)),
-        "collisions": collisions.sum((-2, -1)),
+        "episode_reward": sum(value.sum((-2, -1)) for value in reward.values()),
+        "collisions": sum(
+            value.sum((-2, -1)) for value in per_agent("episode_collisions").values()
+        ),
         "cost_return": cost_return,
         "violation": (cost_return > 0).float(),
         "distance": distance.mean((-2, -1)) / steps,
         "success": success.mean((-2, -1)),
         "length": steps,
     }
-    for team, agents in teams.items():
-        summaries[f"{team}_episode_reward"] = reward[:, agents].sum((-2, -1))
+    for g, group_teams in groups.items():
+        if len(groups) > 1:
+            summaries[f"{g}_episode_reward"] = reward[g].sum((-2, -1))
+        for team, agents in group_teams.items():
+            summaries[f"{team}_episode_reward"] = reward[g][:, agents].sum((-2, -1))
     return summaries
 
 
 def completed_episodes(
-    batch: TensorDictBase, group: str, teams: Mapping[str, slice] = NO_TEAMS
+    batch: TensorDictBase, group: str | Groups, teams: Mapping[str, slice] = NO_TEAMS
 ) -> dict[str, torch.Tensor]:
     """Measures of every episode that ends inside a collected batch."""
     done = batch.get(("next", "done")).squeeze(-1)  # [B, T]
@@ -68,7 +91,7 @@ def completed_episodes(
 
 
 def first_episodes(
-    rollout: TensorDictBase, group: str, teams: Mapping[str, slice] = NO_TEAMS
+    rollout: TensorDictBase, group: str | Groups, teams: Mapping[str, slice] = NO_TEAMS
 ) -> dict[str, torch.Tensor]:
     """Measures of the first episode of every world of a ``[B, T]`` rollout."""
     done = rollout.get(("next", "done")).squeeze(-1)  # [B, T]
@@ -78,20 +101,26 @@ def first_episodes(
     return episode_summaries(rollout, group, first, teams)
 
 
-def safety_stats(batch: TensorDictBase, group: str) -> dict[str, float]:
-    """Safety-layer measures of a collected batch (empty without a layer).
+def safety_stats(batch: TensorDictBase, group: str | Groups) -> dict[str, float]:
+    """Safety-layer measures of a collected batch (empty without a layer), over the
+    agents of every group the layer acts on.
 
     ``intervention_rate``: share of agent-steps whose action the layer moved;
     ``correction``: mean ‖a* − ã‖; ``infeasible``: share of agent-steps left with a
     linearized violation (the constraints could not all be met).
     """
-    safety = batch.get((group, "safety"), None)
-    if safety is None:
+    layers = [batch.get((g, "safety"), None) for g in as_groups(group)]
+    layers = [safety for safety in layers if safety is not None]
+    if not layers:
         return {}
+
+    def mean(name: str, value=lambda x: x) -> float:
+        return torch.cat([value(s.get(name)).float().flatten() for s in layers]).mean().item()
+
     return {
-        "intervention_rate": safety.get("intervened").float().mean().item(),
-        "correction": safety.get("correction").mean().item(),
-        "infeasible": (safety.get("violation") > 1e-4).float().mean().item(),
+        "intervention_rate": mean("intervened"),
+        "correction": mean("correction"),
+        "infeasible": mean("violation", lambda violation: violation > 1e-4),
     }
 
 
@@ -121,7 +150,7 @@ def evaluation_rollout(
 def evaluate(
     env: EnvBase,
     policy: TensorDictModuleBase,
-    group: str,
+    group: str | Groups,
     max_steps: int,
     teams: Mapping[str, slice] = NO_TEAMS,
 ) -> dict[str, float]:
