@@ -152,3 +152,18 @@ def test_groups_of_lists_every_group_with_its_sizes() -> None:
     assert [(g.group, g.n_agents) for g in groups.values()] == [("pursuers", 3), ("evaders", 1)]
     with pytest.raises(ValueError, match="needs one group"):
         builders.agents_of(env)
+
+
+def test_each_group_acts_through_its_own_safety_layer(tmp_path: Path) -> None:
+    experiment = Experiment(compose_config([*TINY, "safety=layer", "logger=none"], tmp_path))
+    layers = list(experiment.algorithm.safety)
+    assert [layer.group for layer in layers] == ["pursuers", "evaders"][: len(layers)]
+    batch = experiment.collect()
+    assert ("pursuers", "action_raw") in batch.keys(True)
+    stats = experiment.train_round(batch)
+    assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
+
+
+def test_a_learned_layer_with_several_groups_is_refused_naming_the_model(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="safety.model=learned with several groups"):
+        Experiment(compose_config([*TINY, "safety=learned"], tmp_path))

@@ -22,7 +22,6 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_safe_marl.objectives import TargetUpdates
-from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents, groups_of
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.update import gradient_step
@@ -38,7 +37,8 @@ class Algorithm(ABC):
     Args:
         cfg (DictConfig): the run's config (``cfg.algo`` is this algorithm's).
         env (EnvBase): the training env; its specs size the networks.
-        safety (SafetyLayer, optional): the safety layer the policies act through.
+        safety (TensorDictModuleBase, optional): the safety layer the policies act through (with
+            several groups, a sequence of one layer per group).
     """
 
     on_policy: ClassVar[bool] = False  # True: the update consumes the collected batch itself
@@ -51,7 +51,9 @@ class Algorithm(ABC):
     collection_policy: TensorDictModuleBase
     evaluation_policy: TensorDictModuleBase
 
-    def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
+    def __init__(
+        self, cfg: DictConfig, env: EnvBase, safety: TensorDictModuleBase | None = None
+    ) -> None:
         self.cfg = cfg
         self.groups: dict[str, Agents] = groups_of(env)
         if len(self.groups) > 1 and not self.several_groups:

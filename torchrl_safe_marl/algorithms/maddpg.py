@@ -26,7 +26,6 @@ from torchrl_safe_marl.objectives import (
     MultiGroupMADDPGLoss,
     TargetUpdates,
 )
-from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents
 from torchrl_safe_marl.training.config import config_section
 
@@ -46,7 +45,9 @@ class MADDPG(Algorithm):
 
     several_groups = True
 
-    def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
+    def __init__(
+        self, cfg: DictConfig, env: EnvBase, safety: TensorDictModuleBase | None = None
+    ) -> None:
         super().__init__(cfg, env, safety)
         exploration = cfg.exploration
         self.actors: dict[str, TensorDictModuleBase] = {}

@@ -23,7 +23,7 @@ import math
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TruncatedNormal, ValueOperator
@@ -31,7 +31,6 @@ from torchrl.objectives import ReinforceLoss, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
 from torchrl_safe_marl.modules import action_bounds_from_spec
-from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training.builders import Agents
 
 
@@ -40,7 +39,9 @@ class Reinforce(Algorithm):
 
     on_policy = True
 
-    def __init__(self, cfg: DictConfig, env: EnvBase, safety: SafetyLayer | None = None) -> None:
+    def __init__(
+        self, cfg: DictConfig, env: EnvBase, safety: TensorDictModuleBase | None = None
+    ) -> None:
         super().__init__(cfg, env, safety)
         self.actor = stochastic_actor(cfg, env, self.agents.group, self.agents.observation_dim)
         self.collection_policy = self.evaluation_policy = self.actor

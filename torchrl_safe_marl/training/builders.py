@@ -16,9 +16,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import (
-    TensorDictModuleBase,
-)
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
@@ -129,16 +127,17 @@ PRETRAIN_BEHAVIOURS = ("random", "scripted")  # the actions of Dalal's step 1
 
 
 def build_constraint_model(
-    cfg: DictConfig, env: EnvBase, fit: bool
+    cfg: DictConfig, env: EnvBase, fit: bool, group: str | None = None
 ) -> tuple[TensorDictModuleBase, FitReport | None]:
-    """The constraint model of ``cfg.safety.model``.
+    """The constraint model of ``cfg.safety.model`` for ``group`` (the env's only one by
+    default).
 
     ``analytic`` reads the env's ``constraint_jacobian``. ``learned`` is Dalal et al.'s
     g(o; w_k): loaded from ``cfg.safety.pretrain.load`` if given, otherwise, when
     ``fit`` is set, fitted on random-action episodes of ``env`` (step 1 of Safe-MADDPG),
     else built untrained (its weights then come from a checkpoint).
     """
-    agents = agents_of(env)
+    agents = agents_of(env) if group is None else groups_of(env)[group]
     if cfg.safety.model not in SAFETY_MODELS:
         raise ConfigError(
             f"safety.model={cfg.safety.model!r} is unknown; known: {list(SAFETY_MODELS)}"
@@ -208,14 +207,18 @@ def build_constraint_model(
 
 
 def build_safety(
-    cfg: DictConfig, env: EnvBase, model: TensorDictModuleBase | None = None
+    cfg: DictConfig,
+    env: EnvBase,
+    model: TensorDictModuleBase | None = None,
+    group: str | None = None,
 ) -> SafetyLayer | None:
-    """The safety layer of ``cfg.safety`` (``None`` when it is off)."""
+    """The safety layer of ``cfg.safety`` for ``group`` (the env's only one by default;
+    ``None`` when it is off)."""
     if not cfg.safety.enabled:
         return None
-    agents = agents_of(env)
+    agents = agents_of(env) if group is None else groups_of(env)[group]
     if model is None:
-        model, _ = build_constraint_model(cfg, env, fit=False)
+        model, _ = build_constraint_model(cfg, env, fit=False, group=agents.group)
     with config_section("safety"):
         return SafetyLayer(
             model,
@@ -228,6 +231,23 @@ def build_safety(
             iterations=cfg.safety.get("iterations", 1),
             action_spec=env.full_action_spec[agents.group, "action"],
         )
+
+
+def build_group_layers(cfg: DictConfig, env: EnvBase) -> TensorDictSequential:
+    """One safety layer per group that has constraints, with the analytic model, for an
+    env of several groups (each group's actions are corrected against its own
+    constraints: team mates and obstacles)."""
+    if cfg.safety.model != "analytic":
+        raise ConfigError(
+            f"safety.model={cfg.safety.model} with several groups of agents "
+            f"{list(base_env(env).group_map)}: only safety.model=analytic is built per group"
+        )
+    layers = [
+        build_safety(cfg, env, group=group)
+        for group in base_env(env).group_map
+        if env.observation_spec[group, "constraint"].shape[-1] > 0
+    ]
+    return TensorDictSequential(*layers)
 
 
 def build_collector(

@@ -152,7 +152,9 @@ class Experiment:
             self.buffer = builders.build_replay_buffer(cfg, self.env, keys)
         self.fit: FitReport | None = None
         safety = None
-        if cfg.safety.enabled:
+        if cfg.safety.enabled and len(builders.groups_of(self.env)) > 1:
+            safety = builders.build_group_layers(cfg, self.env)
+        elif cfg.safety.enabled:
             with allocation_errors("building the constraint model (safety.pretrain.*)"):
                 model, self.fit = builders.build_constraint_model(
                     cfg, self.env, fit=training and resume is None
