@@ -8,13 +8,15 @@ from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario
 from torchrl_safe_marl.envs.scenarios.formation import Formation
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.obstacles import Obstacles
+from torchrl_safe_marl.envs.scenarios.push import Push
 from torchrl_safe_marl.envs.scenarios.speaker_listener import SpeakerListener
 from torchrl_safe_marl.envs.scenarios.tag import Tag
 from torchrl_safe_marl.envs.scenarios.uav import UAV
 from torchrl_safe_marl.envs.scenarios.unicycle import Unicycle
 
 SCENARIOS: dict[str, type[Scenario]] = {
-    cls.name: cls for cls in (Navigation, Obstacles, Formation, UAV, Tag, Unicycle, SpeakerListener)
+    cls.name: cls
+    for cls in (Navigation, Obstacles, Formation, UAV, Tag, Unicycle, SpeakerListener, Push)
 }
 
 
