@@ -164,6 +164,14 @@ def test_pettingzoo_adapter_passes_parallel_api_test(action_format: str) -> None
     parallel_api_test(env, num_cycles=60)
 
 
+def test_rgb_array_render_draws_the_world() -> None:
+    env = parallel_env("speaker_listener", render_mode="rgb_array")
+    env.reset(seed=0)
+    colors = env.scenario.entity_colors(env.simulator.world)
+    assert colors.shape == (5, 3) and ((colors >= 0) & (colors <= 1)).all()
+    assert env.render().shape == (480, 480, 3)
+
+
 def test_torchrl_pettingzoo_wrapper_groups_as_our_env() -> None:
     wrapped = PettingZooWrapper(env=parallel_env("speaker_listener", action_format="mpe"))
     ours = ParticleEnv("speaker_listener", num_envs=1, action_format="mpe")

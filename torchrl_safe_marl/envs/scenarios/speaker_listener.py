@@ -133,7 +133,7 @@ class SpeakerListener(Scenario):
         colors = np.tile(np.asarray(AGENT_COLOR), (world.n_entities, 1))
         colors[self.n_agents :] = LANDMARK_COLORS
         if len(self.goal):  # the listener in its goal's colour, lighter (world 0)
-            colors[LISTENER] = LANDMARK_COLORS[self.goal[0]] + 0.45
+            colors[LISTENER] = np.minimum(LANDMARK_COLORS[self.goal[0]] + 0.45, 1.0)
         return colors
 
     def extra_repr(self) -> str:
