@@ -1,8 +1,9 @@
 """PettingZoo ``ParallelEnv`` over one particle world.
 
 Agents are named after their group and their index in it (``agent_0``, ``agent_1``,
-…; ``pursuer_0``, ``evader_0`` in ``tag``; ``speaker_0``, ``listener_0`` in
-``speaker_listener``; ``adversary_0``, ``agent_0`` in ``push``), as mpe2 names them,
+…; ``adversary_0``, ``agent_0`` in ``tag`` and ``push``; ``leadadversary_0``,
+``adversary_0``, ``agent_0`` in ``world_comm``; ``speaker_0``, ``listener_0`` in
+``speaker_listener``), as mpe2 names them,
 so that TorchRL's ``PettingZooWrapper`` groups them as it groups mpe2's agents. Each
 agent's observation and action spaces are its group's (:mod:`.action_layout`).
 

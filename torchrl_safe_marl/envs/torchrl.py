@@ -66,14 +66,14 @@ class ParticleEnv(EnvBase):
 
     Args:
         scenario: scenario name (``"navigation"``, ``"obstacles"``, ``"formation"``,
-            ``"uav"``, ``"tag"``, ``"unicycle"``, ``"speaker_listener"``, ``"push"``) or a
-            built scenario.
+            ``"uav"``, ``"tag"``, ``"unicycle"``, ``"speaker_listener"``, ``"push"``,
+            ``"world_comm"``) or a built scenario.
         num_envs: number of worlds ``B`` (the env's batch size).
         max_steps: episode length, reported as truncation (25 by default).
         seed: seed of the initial states.
         action_format: ``"force"`` or ``"mpe"``, see :class:`ParticleSimulator`.
         group_map: ``"teams"`` — one group per team of the scenario (``"agents"`` for
-            cooperative scenarios; pursuers and evaders in ``"tag"``);
+            cooperative scenarios; ``"adversary"`` and ``"agent"`` in ``"tag"``);
             ``"all_in_one"`` — every agent in the group ``"agents"`` (for scenarios
             whose agents all have the same observation and action sizes).
         device: torch device of the tensordicts.
