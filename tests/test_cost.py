@@ -117,14 +117,17 @@ def test_uav_cost_counts_a_uav_resting_on_the_ground() -> None:
 @pytest.mark.parametrize("group_map", ["teams", "all_in_one"])
 def test_root_cost_sums_every_agent_of_every_group(group_map: str) -> None:
     scenario, kwargs = NO_VIOLATIONS["tag"]
-    env = ParticleEnv(scenario, num_envs=8, seed=0, group_map=group_map, **kwargs)
+    layout = "common" if group_map == "all_in_one" else "mpe"  # one layout for one group
+    env = ParticleEnv(
+        scenario, num_envs=8, seed=0, group_map=group_map, observation_layout=layout, **kwargs
+    )
     rollout = random_rollout(env)["next"]
     per_agent = torch.cat([rollout[group, "cost"] for group in env.group_map], dim=-2)
     assert per_agent.shape[-2] == env.n_agents
     torch.testing.assert_close(rollout["cost"], per_agent.sum(dim=-2))
     if group_map == "teams":
-        assert set(env.group_map) == {"pursuers", "evaders"}
-        assert rollout["pursuers", "cost"].sum() > 0 and rollout["evaders", "cost"].sum() > 0
+        assert set(env.group_map) == {"adversary", "agent"}
+        assert rollout["adversary", "cost"].sum() > 0 and rollout["agent", "cost"].sum() > 0
 
 
 @pytest.mark.parametrize("case", list(PENALISED))

@@ -196,16 +196,22 @@ def test_constraint_partner_indexes_the_agents_of_the_same_group() -> None:
     assert (td["beacon", "constraint_partner"] == -1).all()  # the beacon is not constrained
 
 
-def test_tag_evaders_partners_are_indices_among_the_evaders() -> None:
+def test_tag_good_agents_partners_are_indices_among_the_good_agents() -> None:
     env = ParticleEnv("tag", num_envs=4, seed=0, n_pursuers=3, n_evaders=3)
     td = env.reset()
-    evaders = td["evaders", "constraint_partner"]  # [B, 3, K]: 2 team mates, 2 obstacles
+    evaders = td["agent", "constraint_partner"]  # [B, 3, K]: 2 team mates, 2 obstacles
     assert ((evaders[..., :2] >= 0) & (evaders[..., :2] < 3)).all()
     assert (evaders[..., 2:] == -1).all()
     world_partner = torch.as_tensor(env.simulator.constraints().partner[:, 3:])
     torch.testing.assert_close(evaders, torch.where(world_partner >= 0, world_partner - 3, -1))
     all_in_one = ParticleEnv(
-        "tag", num_envs=4, seed=0, n_pursuers=3, n_evaders=3, group_map="all_in_one"
+        "tag",
+        num_envs=4,
+        seed=0,
+        n_pursuers=3,
+        n_evaders=3,
+        group_map="all_in_one",
+        observation_layout="common",
     )
     torch.testing.assert_close(
         all_in_one.reset()["agents", "constraint_partner"],

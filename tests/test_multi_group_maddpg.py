@@ -98,32 +98,33 @@ TINY = [
     "eval.interval_frames=200",
     "env=tag",
     "env.group_map=teams",
+    "env.observation_layout=mpe",  # mpe2's observations: the groups' sizes differ
 ]
 
 
-def test_pursuers_and_evaders_train_together_as_two_groups(tmp_path: Path) -> None:
+def test_adversaries_and_good_agents_train_together_as_two_groups(tmp_path: Path) -> None:
     experiment = Experiment(compose_config([*TINY, "logger=none"], tmp_path))
     algorithm = experiment.algorithm
-    assert isinstance(algorithm, MADDPG) and list(algorithm.groups) == ["pursuers", "evaders"]
+    assert isinstance(algorithm, MADDPG) and list(algorithm.groups) == ["adversary", "agent"]
     assert isinstance(algorithm.loss, MultiGroupMADDPGLoss)
     before = {
         group: [p.clone() for p in loss.actor_network_params.values(True, True)]
         for group, loss in algorithm.loss.group_losses.items()
     }
     stats = experiment.run()
-    assert {"pursuers_episode_reward", "evaders_episode_reward", "cost_return"} <= set(stats)
+    assert {"adversary_episode_reward", "agent_episode_reward", "cost_return"} <= set(stats)
     for group, loss in algorithm.loss.group_losses.items():
         after = list(loss.actor_network_params.values(True, True))
         assert any(not torch.equal(a, b) for a, b in zip(after, before[group])), group
     stored = set(experiment.buffer.sample().keys(True, True))
-    assert {("pursuers", "action"), ("evaders", "action"), ("next", "evaders", "reward")} <= stored
+    assert {("adversary", "action"), ("agent", "action"), ("next", "agent", "reward")} <= stored
 
 
 def test_evaluate_plays_each_trained_group_against_a_random_one(tmp_path: Path, capsys) -> None:
     Experiment(compose_config([*TINY, "logger=none"], tmp_path)).run()
     results = evaluate.main([f"checkpoint={tmp_path}", "episodes=4", "plots=1"])
-    assert {"checkpoint, random pursuers", "checkpoint, random evaders"} <= set(results)
-    assert "pursuers_episode_reward" in capsys.readouterr().out
+    assert {"checkpoint, random adversary", "checkpoint, random agent"} <= set(results)
+    assert "adversary_episode_reward" in capsys.readouterr().out
     assert (tmp_path / "evaluation" / "trajectory_0.png").is_file()
 
 
@@ -142,14 +143,14 @@ def test_one_group_algorithms_refuse_several_groups_naming_them(algo: str, tmp_p
     if algo == "reinforce":
         overrides = [o for o in overrides if not o.startswith("collector.init_random")]
         overrides += ["collector.init_random_frames=0"]
-    with pytest.raises(ConfigError, match=f"algo={algo} trains one group.*pursuers"):
+    with pytest.raises(ConfigError, match=f"algo={algo} trains one group.*adversary"):
         Experiment(compose_config(overrides, tmp_path))
 
 
 def test_groups_of_lists_every_group_with_its_sizes() -> None:
     env = builders.build_env(compose_config(["env=tag", "env.group_map=teams"]), seed=0)
     groups = builders.groups_of(env)
-    assert [(g.group, g.n_agents) for g in groups.values()] == [("pursuers", 3), ("evaders", 1)]
+    assert [(g.group, g.n_agents) for g in groups.values()] == [("adversary", 3), ("agent", 1)]
     with pytest.raises(ValueError, match="needs one group"):
         builders.agents_of(env)
 
@@ -157,9 +158,9 @@ def test_groups_of_lists_every_group_with_its_sizes() -> None:
 def test_each_group_acts_through_its_own_safety_layer(tmp_path: Path) -> None:
     experiment = Experiment(compose_config([*TINY, "safety=layer", "logger=none"], tmp_path))
     layers = list(experiment.algorithm.safety)
-    assert [layer.group for layer in layers] == ["pursuers", "evaders"][: len(layers)]
+    assert [layer.group for layer in layers] == ["adversary", "agent"][: len(layers)]
     batch = experiment.collect()
-    assert ("pursuers", "action_raw") in batch.keys(True)
+    assert ("adversary", "action_raw") in batch.keys(True)
     stats = experiment.train_round(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
 

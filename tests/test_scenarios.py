@@ -47,8 +47,8 @@ def random_steps(scenario: Scenario, world: World, steps: int, seed: int = 1) ->
         scenario.after_step(world)
 
 
-def observation_size(scenario: Scenario) -> int:
-    """The observation sizes stated in the scenario docstrings."""
+def observation_size(scenario: Scenario) -> int | dict[str, int]:
+    """The observation sizes stated in the scenario docstrings (per group where they differ)."""
     n, d = scenario.n_agents, scenario.dim_p
     m = scenario.n_obstacles
     if scenario.name == "obstacles":
@@ -60,10 +60,21 @@ def observation_size(scenario: Scenario) -> int:
     if scenario.name == "uav":
         return 9 + 3 * (n - 1) + 3 * m
     if scenario.name == "tag":
-        return 2 * d + m * d + 2 * (n - 1) * d + 1
+        shared = 2 * d + m * d + (n - 1) * d
+        return {
+            "adversary": shared + scenario.n_good * d,
+            "agent": shared + (scenario.n_good - 1) * d,
+        }
     if scenario.name == "unicycle":
         return 8 + 2 * (n - 1) + 2 * m
     raise AssertionError(scenario.name)
+
+
+def per_group(observation: np.ndarray | dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A copy of an observation as one array per group (``""``: one for every agent)."""
+    if isinstance(observation, dict):
+        return {group: obs.copy() for group, obs in observation.items()}
+    return {"": observation.copy()}
 
 
 # ---- every scenario ---------------------------------------------------------------------
@@ -86,7 +97,13 @@ def test_env_passes_torchrl_spec_check(name: str) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_observation_size_follows_documented_layout(name: str) -> None:
     scenario, world = build(name)
-    assert scenario.observation(world).shape == (4, scenario.n_agents, observation_size(scenario))
+    observation, size = scenario.observation(world), observation_size(scenario)
+    if isinstance(size, dict):
+        shapes = {group: obs.shape for group, obs in observation.items()}
+        groups = scenario.groups().items()
+        assert shapes == {g: (4, len(range(scenario.n_agents)[a]), size[g]) for g, a in groups}
+    else:
+        assert observation.shape == (4, scenario.n_agents, size)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -124,7 +141,7 @@ def test_constraints_are_negated_coasting_path_clearance(name: str) -> None:
     agents = np.arange(n_agents)
     mates = np.ones((n_agents, n_agents), dtype=bool)
     if name == "tag":
-        mates = scenario.is_pursuer[:, None] == scenario.is_pursuer[None, :]
+        mates = scenario.is_adversary[:, None] == scenario.is_adversary[None, :]
     allowed = mates & ~np.eye(n_agents, dtype=bool)
     agent_clearance = np.where(allowed, path_clearance(world, agents, agents), np.inf).min(-1)
     has_mate = allowed.any(axis=-1)[None, :].repeat(world.num_envs, 0)
@@ -250,14 +267,15 @@ def test_same_seed_gives_same_episode(name: str) -> None:
 def test_reset_of_some_worlds_leaves_the_others_untouched(name: str) -> None:
     scenario, world = build(name)
     random_steps(scenario, world, 3)
-    before_obs = scenario.observation(world).copy()
+    before_obs = per_group(scenario.observation(world))
     before_pos, before_vel = world.pos.copy(), world.vel.copy()
     scenario.reset_world(world, np.array([0, 2]), np.random.default_rng(5))
     world.state_changed()
     kept = np.array([1, 3])
     np.testing.assert_array_equal(world.pos[kept], before_pos[kept])
     np.testing.assert_array_equal(world.vel[kept], before_vel[kept])
-    np.testing.assert_array_equal(scenario.observation(world)[kept], before_obs[kept])
+    for group, observation in per_group(scenario.observation(world)).items():
+        np.testing.assert_array_equal(observation[kept], before_obs[group][kept])
     assert not np.array_equal(world.pos[0], before_pos[0])
 
 
@@ -445,16 +463,16 @@ def test_uav_ground_stops_descent_at_zero_height() -> None:
 
 
 # ---- tag -----------------------------------------------------------------------------------
-def test_tag_groups_split_pursuers_from_evaders() -> None:
+def test_tag_groups_split_adversaries_from_good_agents() -> None:
     scenario = make_scenario("tag", n_pursuers=5, n_evaders=3)
     assert scenario.n_agents == 8
-    assert scenario.groups() == {"pursuers": slice(0, 5), "evaders": slice(5, 8)}
+    assert scenario.groups() == {"adversary": slice(0, 5), "agent": slice(5, 8)}
 
 
 @pytest.mark.parametrize("preset", list(PRESETS))
 def test_tag_presets_build_envs(preset: str) -> None:
     env = ParticleEnv("tag", num_envs=2, seed=0, **PRESETS[preset])
-    assert set(env.group_map) == {"pursuers", "evaders"}
+    assert set(env.group_map) == {"adversary", "agent"}
 
 
 def test_tag_catch_rewards_pursuers_and_costs_the_evader() -> None:

@@ -197,7 +197,7 @@ def test_a_random_team_replaces_only_that_teams_actions() -> None:
         return td.set(("agents", "action"), torch.zeros(6, 4, 2))
 
     torch.manual_seed(0)
-    td = evaluate.with_random_team(still, env, "agents", teams["pursuers"])(env.reset())
+    td = evaluate.with_random_team(still, env, "agents", teams["adversary"])(env.reset())
     action = td["agents", "action"]
     assert (action[:, 3:] == 0).all()
     assert (action[:, :3] != 0).all() and action[:, :3].abs().max() <= 1

@@ -39,7 +39,7 @@ def test_chasing_in_one_group_reports_each_teams_reward() -> None:
     cfg = compose_config(["env=tag_3v1", "env.num_envs=8"])
     env = builders.build_env(cfg, seed=0)
     teams = builders.agents_of(env).teams
-    assert teams == {"pursuers": slice(0, 3), "evaders": slice(3, 4)}
+    assert teams == {"adversary": slice(0, 3), "agent": slice(3, 4)}
     torch.manual_seed(0)
     batch = env.rollout(
         cfg.env.max_steps,
@@ -49,20 +49,20 @@ def test_chasing_in_one_group_reports_each_teams_reward() -> None:
     summaries = completed_episodes(batch, "agents", teams)
     reward = batch["next", "agents", "reward"]  # [B, T, N, 1]
     torch.testing.assert_close(
-        summaries["pursuers_episode_reward"], reward[:, :, :3].sum((1, 2, 3))
+        summaries["adversary_episode_reward"], reward[:, :, :3].sum((1, 2, 3))
     )
-    torch.testing.assert_close(summaries["evaders_episode_reward"], reward[:, :, 3:].sum((1, 2, 3)))
+    torch.testing.assert_close(summaries["agent_episode_reward"], reward[:, :, 3:].sum((1, 2, 3)))
     torch.testing.assert_close(
-        summaries["pursuers_episode_reward"] + summaries["evaders_episode_reward"],
+        summaries["adversary_episode_reward"] + summaries["agent_episode_reward"],
         summaries["episode_reward"],
     )
-    assert "pursuers_episode_reward" not in completed_episodes(batch, "agents")
+    assert "adversary_episode_reward" not in completed_episodes(batch, "agents")
 
 
 def test_teams_of_a_group_are_slices_of_its_own_agent_axis() -> None:
     env = make_env({"scenario": "tag", "num_envs": 2, "n_pursuers": 2, "n_evaders": 3})
-    assert env.teams_of("pursuers") == {"pursuers": slice(0, 2)}
-    assert env.teams_of("evaders") == {"evaders": slice(0, 3)}
+    assert env.teams_of("adversary") == {"adversary": slice(0, 2)}
+    assert env.teams_of("agent") == {"agent": slice(0, 3)}
     with pytest.raises(KeyError, match="agents"):
         env.teams_of("agents")
     nav = make_env({"scenario": "navigation", "num_envs": 2, "group_map": "all_in_one"})

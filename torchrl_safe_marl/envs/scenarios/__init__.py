@@ -13,10 +13,21 @@ from torchrl_safe_marl.envs.scenarios.speaker_listener import SpeakerListener
 from torchrl_safe_marl.envs.scenarios.tag import Tag
 from torchrl_safe_marl.envs.scenarios.uav import UAV
 from torchrl_safe_marl.envs.scenarios.unicycle import Unicycle
+from torchrl_safe_marl.envs.scenarios.world_comm import WorldComm
 
 SCENARIOS: dict[str, type[Scenario]] = {
     cls.name: cls
-    for cls in (Navigation, Obstacles, Formation, UAV, Tag, Unicycle, SpeakerListener, Push)
+    for cls in (
+        Navigation,
+        Obstacles,
+        Formation,
+        UAV,
+        Tag,
+        Unicycle,
+        SpeakerListener,
+        Push,
+        WorldComm,
+    )
 }
 
 

@@ -1,0 +1,292 @@
+"""Chasing with a leader who sees all and speaks: mpe2's ``simple_world_comm_v3``.
+
+Seed 002's chasing with features ("There is food, and escapees are rewarded for being
+nearby. The bunker, when both sides are inside the bunker, is not seen by the outside
+world. The drone cluster has a 'leader' [...] that can see where the drones are at all
+times and can communicate with other drones to coordinate the chase") is mpe2's
+``mpe2/simple_world_comm/simple_world_comm.py``; at mpe2's settings it equals it step
+for step (observations, rewards, contacts, the leader's messages).
+
+Agents, in mpe2's order: the leader (group ``"leadadversary"``, PettingZoo name
+``leadadversary_0``), the other ``P − 1`` adversaries (``"adversary"``,
+``adversary_0``, …; absent for ``P = 1``), both radius 0.075, accel 3.0, max speed
+1.0; the ``E`` good agents (``"agent"``, ``agent_0``, …), radius 0.045, accel 4.0, max
+speed 1.3. Teams, catches, constraints, cost (team mates and obstacles overlapped)
+and metrics: :mod:`.chase`. Entities after the agents, in mpe2's landmark order:
+``M`` obstacles (radius 0.2, colliding), ``K`` food (0.03) and ``F`` forests (0.3),
+neither of which collides.
+
+* **Forests** hide: agent ``i`` is inside forest ``f`` while it overlaps it. ``i``
+  sees another agent ``j`` if ``i`` is the leader, or if they share a forest, or if
+  neither is inside any forest; otherwise ``j``'s position and velocity slots are
+  zero. Obstacles, food and forests are always seen.
+* **Food**: a good agent gains ``food_reward`` per food it overlaps and pays
+  ``0.05 ×`` its distance to the nearest food.
+* **The leader speaks**: its action ends with ``dim_c = 4`` communication values in
+  ``[0, 1]`` (mpe2's continuous action: movement (5), then communication (4)), which
+  every adversary, the leader too, observes the next step.
+
+Observation (mpe2's; ``L = M + K + F`` landmarks)::
+
+    adversary (leader or not):
+        [v_i (D), p_i (D), p_l − p_i for every landmark (L·D),
+         p_j − p_i for every other agent j, zero if hidden ((N−1)·D),
+         v_e for every good agent e, zero if hidden (E·D),
+         ±1 for every forest: +1 while i is inside it (F),
+         the leader's communication (dim_c)]
+    good agent:
+        [v_i, p_i, landmarks (L·D), other agents ((N−1)·D), forests (F),
+         v_e for every other good agent e, zero if hidden ((E−1)·D)]
+
+Reward (mpe2 ``adversary_reward`` / ``agent_reward``), with ``caught(p, e)`` the
+overlap of adversary ``p`` and good agent ``e``::
+
+    adversary p:  catch_reward · Σ_{p',e} caught(p', e) − 0.1 · min_e ‖p_p − p_e‖
+    good agent e: −catch_reward · Σ_p caught(p, e) − 2 · Σ_d bound(|p_e,d|)
+                  + food_reward · #{food overlapped} − 0.05 · min_k ‖p_e − p_k‖
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_safe_marl.envs.scenarios.base import GroupActions, other_agents
+from torchrl_safe_marl.envs.scenarios.chase import ADVERSARY, GOOD, Chase
+from torchrl_safe_marl.envs.scenarios.constraints import pair_collisions
+from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
+from torchrl_safe_marl.envs.world import EntitySpec, World
+
+LEADER = "leadadversary"
+FOOD_SIZE, FOREST_SIZE = 0.03, 0.3
+CHASE_SHAPING = 0.1  # the adversaries' weight of the distance to the nearest good agent
+FOOD_SHAPING = 0.05  # the good agents' weight of the distance to the nearest food
+BOUND_WEIGHT = 2.0  # mpe2 world_comm doubles simple_tag's boundary penalty
+FOOD_COLOR, FOREST_COLOR = (0.15, 0.15, 0.65), (0.6, 0.9, 0.6)
+LEADER_COLOR = (0.65, 0.15, 0.15)
+
+
+class WorldComm(Chase):
+    """A leader adversary sees all and speaks to the others; forests hide; good agents eat.
+
+    Args:
+        n_good: number of good agents ``E`` (mpe2's ``num_good``: 2).
+        n_adversaries: number of adversaries ``P``, the leader included
+            (``num_adversaries``: 4).
+        n_obstacles: number of obstacles ``M`` (``num_obstacles``: 1).
+        n_food: number of food ``K``, at least 1 (``num_food``: 2).
+        n_forests: number of forests ``F`` (``num_forests``: 2).
+        catch_reward: the adversaries' reward per catch, the good agent's loss (mpe2: 5).
+        food_reward: a good agent's reward per food it overlaps (mpe2: 2).
+        n_constraint_agents: team mates each agent has a collision constraint for,
+            default ``min(2, max(P, E) − 1)``.
+        n_constraint_obstacles: obstacles each agent has a collision constraint for,
+            default ``min(2, M)``.
+        constraint_margin: clearance added to the sum of radii in the constraints.
+        terminate_on_success: end the episode when every good agent is caught at once.
+
+    Examples:
+        >>> from torchrl_safe_marl.envs.scenarios import make_scenario
+        >>> scenario = make_scenario("world_comm")
+        >>> scenario.groups()
+        {'leadadversary': slice(0, 1, None), 'adversary': slice(1, 4, None), 'agent': slice(4, 6, None)}
+        >>> world = scenario.make_world(num_envs=2)
+        >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
+        >>> {group: obs.shape for group, obs in scenario.observation(world).items()}
+        {'leadadversary': (2, 1, 34), 'adversary': (2, 3, 34), 'agent': (2, 2, 28)}
+    """
+
+    name = "world_comm"
+    dim_c = 4
+    obstacle_color = (0.25, 0.25, 0.25)  # mpe2 landmark
+    adversary_color = (0.95, 0.45, 0.45)
+    good_color = (0.45, 0.95, 0.45)
+
+    def __init__(
+        self,
+        n_good: int = 2,
+        n_adversaries: int = 4,
+        n_obstacles: int = 1,
+        n_food: int = 2,
+        n_forests: int = 2,
+        catch_reward: float = 5.0,
+        food_reward: float = 2.0,
+        n_constraint_agents: int | None = None,
+        n_constraint_obstacles: int | None = None,
+        constraint_margin: float = 0.0,
+        terminate_on_success: bool = False,
+    ) -> None:
+        if int(n_food) < 1 or int(n_forests) < 0:
+            raise ValueError(
+                f"world_comm needs at least one food and no negative forest count, "
+                f"got n_food={n_food}, n_forests={n_forests}"
+            )
+        super().__init__(
+            n_adversaries,
+            n_good,
+            n_obstacles,
+            obstacle_size=0.2,
+            size=(0.075, 0.045),
+            accel=(3.0, 4.0),
+            max_speed=(1.0, 1.3),
+            catch_reward=catch_reward,
+            n_constraint_agents=n_constraint_agents,
+            n_constraint_obstacles=n_constraint_obstacles,
+            constraint_margin=constraint_margin,
+            terminate_on_success=terminate_on_success,
+        )
+        self.n_food, self.n_forests = int(n_food), int(n_forests)
+        self.food_reward = float(food_reward)
+        self.is_leader = np.arange(self.n_agents) == 0  # [N]
+        self._others = other_agents(self.n_agents)  # [N, N-1]
+        # the good agents whose velocity each group observes: every one for an
+        # adversary, the other ones for a good agent
+        good = np.arange(self.n_adversaries, self.n_agents)
+        self._observed_good = {
+            group: np.tile(good, (len(range(self.n_agents)[agents]), 1))
+            for group, agents in self.groups().items()
+            if group != GOOD
+        }
+        self._observed_good[GOOD] = good[other_agents(self.n_good)]  # [E, E-1]
+
+    def groups(self) -> dict[str, slice]:
+        groups = {LEADER: slice(0, 1), ADVERSARY: slice(1, self.n_adversaries)}
+        if self.n_adversaries == 1:
+            del groups[ADVERSARY]
+        return {**groups, GOOD: self.good_agents}
+
+    def group_actions(self) -> dict[str, GroupActions]:
+        actions = dict.fromkeys(self.groups(), GroupActions())
+        actions[LEADER] = GroupActions(moves=True, speaks=True)
+        return actions
+
+    @property
+    def food_idx(self) -> np.ndarray:
+        """Entity indices of the food, ``[K]`` (after the obstacles)."""
+        start = self.n_agents + self.n_obstacles
+        return np.arange(start, start + self.n_food)
+
+    @property
+    def forest_idx(self) -> np.ndarray:
+        """Entity indices of the forests, ``[F]`` (last)."""
+        start = self.n_agents + self.n_obstacles + self.n_food
+        return np.arange(start, start + self.n_forests)
+
+    def make_world(self, num_envs: int) -> World:
+        n_static = self.n_obstacles + self.n_food + self.n_forests
+        sizes = np.concatenate(
+            [
+                self.agent_size,
+                np.full(self.n_obstacles, self.obstacle_size),
+                np.full(self.n_food, FOOD_SIZE),
+                np.full(self.n_forests, FOREST_SIZE),
+            ]
+        )
+        movable = np.arange(len(sizes)) < self.n_agents
+        collide = np.arange(len(sizes)) < self.n_agents + self.n_obstacles
+        max_speed = np.concatenate([self.agent_max_speed, np.full(n_static, np.inf)])
+        spec = EntitySpec.build(sizes, movable=movable, collide=collide, max_speed=max_speed)
+        return World(
+            num_envs=num_envs,
+            n_agents=self.n_agents,
+            entities=spec,
+            dim_p=self.dim_p,
+            dim_c=self.dim_c,
+        )
+
+    def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
+        self.place_agents(world, env_ids, rng)
+        marks = np.r_[self.food_idx, self.forest_idx]  # mpe2: uniform in [-0.9, 0.9]
+        shape = (len(env_ids), len(marks), world.dim_p)
+        world.pos[env_ids[:, None], marks[None, :]] = rng.uniform(-0.9, 0.9, shape)
+
+    # ---- per-step quantities ---------------------------------------------------------
+    def in_forest(self, world: World) -> np.ndarray:
+        """Whether each agent overlaps each forest, ``[B, N, F]``."""
+        return world.memo(
+            "in_forest", lambda: pair_collisions(world, slice(0, self.n_agents), self.forest_idx)
+        )
+
+    def visible(self, world: World) -> np.ndarray:
+        """Whether agent ``i`` sees agent ``j``, ``[B, N, N]`` (mpe2's forest rule)."""
+
+        def compute() -> np.ndarray:
+            inside = self.in_forest(world)  # [B, N, F]
+            shared_forest = (inside[:, :, None, :] & inside[:, None, :, :]).any(axis=-1)
+            outside = ~inside.any(axis=-1)  # [B, N]
+            both_outside = outside[:, :, None] & outside[:, None, :]
+            return shared_forest | both_outside | self.is_leader[None, :, None]
+
+        return world.memo("visible", compute)
+
+    def food_eaten(self, world: World) -> np.ndarray:
+        """Food each good agent overlaps, ``[B, E]``."""
+        return world.memo(
+            "food_eaten",
+            lambda: pair_collisions(world, self.good_agents, self.food_idx).sum(axis=-1),
+        )
+
+    def observation(self, world: World) -> dict[str, np.ndarray]:
+        pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
+        num_envs, n_agents = world.num_envs, self.n_agents
+        visible = self.visible(world)  # [B, N, N]
+        landmark_rel = world.pos[:, None, n_agents:, :] - pos[:, :, None, :]  # [B, N, L, D]
+        sees_other = visible[:, np.arange(n_agents)[:, None], self._others]  # [B, N, N-1]
+        other_rel = pos[:, self._others, :] - pos[:, :, None, :]  # [B, N, N-1, D]
+        other_rel = np.where(sees_other[..., None], other_rel, 0.0)
+        forests = np.where(self.in_forest(world), 1.0, -1.0)  # [B, N, F]
+        shared = [
+            vel,
+            pos,
+            landmark_rel.reshape(num_envs, n_agents, -1),
+            other_rel.reshape(num_envs, n_agents, -1),
+        ]
+        leader_says = world.comm[:, :1]  # [B, 1, dim_c]
+        observations = {}
+        for group, agents in self.groups().items():
+            members = np.arange(n_agents)[agents]
+            good = self._observed_good[group]  # [n_g, k]
+            sees_good = visible[:, members[:, None], good]  # [B, n_g, k]
+            good_vel = np.where(sees_good[..., None], vel[:, good, :], 0.0)
+            good_vel = good_vel.reshape(num_envs, len(members), -1)
+            parts = [part[:, agents] for part in shared]
+            if group == GOOD:
+                parts += [forests[:, agents], good_vel]
+            else:
+                says = np.broadcast_to(leader_says, (num_envs, len(members), self.dim_c))
+                parts += [good_vel, forests[:, agents], says]
+            observations[group] = np.concatenate(parts, axis=-1, dtype=np.float32)
+        return observations
+
+    def reward(self, world: World) -> np.ndarray:
+        team_catches, caught_by = self.catch_counts(world)  # [B], [B, E]
+        chase = self.chase_distances(world)  # [B, P, E]
+        adversary = self.catch_reward * team_catches[:, None] - CHASE_SHAPING * chase.min(axis=2)
+        good_pos = world.pos[:, self.good_agents]
+        food_distance = world.distances(self.good_agents, self.food_idx).min(axis=-1)  # [B, E]
+        good = (
+            -self.catch_reward * caught_by
+            - BOUND_WEIGHT * boundary_penalty(good_pos)
+            + self.food_reward * self.food_eaten(world)
+            - FOOD_SHAPING * food_distance
+        )
+        return np.concatenate([adversary, good], axis=1)
+
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        """The chase's metrics (:mod:`.chase`) and ``food``: food a good agent overlaps
+        (0 for an adversary)."""
+        food = np.zeros((world.num_envs, self.n_agents))
+        food[:, self.good_agents] = self.food_eaten(world)
+        return {**super().info(world), "food": food}
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        colors = super().entity_colors(world)
+        colors[0] = LEADER_COLOR
+        colors[self.food_idx] = FOOD_COLOR
+        colors[self.forest_idx] = FOREST_COLOR
+        return colors
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_good={self.n_good}, n_adversaries={self.n_adversaries}, "
+            f"n_obstacles={self.n_obstacles}, n_food={self.n_food}, n_forests={self.n_forests}"
+        )
