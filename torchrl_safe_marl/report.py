@@ -207,10 +207,12 @@ def _value_at(
     return float(values[at[-1]]) if at.size else None
 
 
-def team_rewards(runs: list[Run]) -> list[str]:
-    """The per-team evaluation rewards that any run logged (chasing: pursuers, evaders)."""
+def extra_metrics(runs: list[Run]) -> list[str]:
+    """The per-group and per-team evaluation rewards that any run logged (chasing:
+    pursuers, evaders), and the final distances (``eval/final_*``, e.g. the listener's
+    and the centre-of-landmarks heuristic's)."""
     tags = {tag for run in runs for tag in run.scalars if tag.startswith("eval/")}
-    return sorted(tag for tag in tags if tag.endswith(TEAM_REWARD))
+    return sorted(tag for tag in tags if tag.endswith(TEAM_REWARD) or "/final_" in tag)
 
 
 def save_curves(runs: list[Run], metric: str, path: Path) -> Path | None:
@@ -248,7 +250,7 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(f"no runs with TensorBoard or CSV logs under {sweeps}")
     out = args.out or args.sweep_dirs[0]
     out.mkdir(parents=True, exist_ok=True)
-    metrics = (*FINAL_METRICS, *team_rewards(runs))
+    metrics = (*FINAL_METRICS, *extra_metrics(runs))
     table = summary_table(runs, metrics)
     lines = [f"# Sweep {sweeps}", "", table, ""]
     for metric in metrics:

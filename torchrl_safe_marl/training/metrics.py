@@ -6,7 +6,10 @@ The reported measures follow seed 003: **episode reward** is the reward summed o
 agents and steps; **distance** is the scenario's per-step distance metric averaged
 over the episode's steps (navigation: Σ over landmarks of the nearest agent's
 distance); **collisions** is the number of (agent, step) pairs in collision, summed
-over the agents of the episode; **cost_return** is the env's per-agent cost (collisions
+over the agents of the episode; **final_distance** (and **final_<name>** for every
+other ``*distance`` metric of the scenario, e.g. speaker–listener's
+``centre_distance``) is its value at the episode's last step, averaged over agents;
+**cost_return** is the env's per-agent cost (collisions
 and boundary violations, see the scenarios) summed over agents and steps, the cost
 return of a constrained MDP; **violation** is 1 for an episode with any cost (the
 share of unsafe episodes, as a mean); **success** is the scenario's success flag at the
@@ -74,6 +77,10 @@ def episode_summaries(
         "success": success.mean((-2, -1)),
         "length": steps,
     }
+    info_names = nxt.get((next(iter(groups)), "info")).keys()
+    for name in (name for name in info_names if name.endswith("distance")):
+        at_end = torch.cat(list(per_agent("info", name).values()), -2)  # at the last step
+        summaries[f"final_{name}"] = at_end.mean((-2, -1))
     for g, group_teams in groups.items():
         if len(groups) > 1:
             summaries[f"{g}_episode_reward"] = reward[g].sum((-2, -1))
