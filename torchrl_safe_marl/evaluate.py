@@ -280,6 +280,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "success",
         "length",
     ]
+    metrics += sorted(key for key in results["checkpoint"] if key.startswith("final_"))
     if safety is not None:
         metrics += ["correction", "infeasible"]
     print(
