@@ -8,6 +8,9 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, open_dict
 
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.metrics import evaluate
+
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
 # A training run of a few seconds: 100-frame rounds of 4 worlds, a small buffer and
@@ -39,3 +42,15 @@ def compose_config(overrides: Sequence[str] = (), run_dir: Path | str | None = N
 def steps_of(counters: dict) -> tuple[int, int]:
     """The frames collected and the gradient steps taken, of a checkpoint's counters."""
     return counters["frames"], counters["updates"]
+
+
+def random_policy_reward(cfg: DictConfig) -> float:
+    """The evaluation reward of uniformly random actions on a run's evaluation worlds."""
+    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
+    action_spec = eval_env.full_action_spec
+
+    def random_policy(td):
+        return td.update(action_spec.rand())
+
+    groups = dict.fromkeys(builders.groups_of(eval_env), {})
+    return evaluate(eval_env, random_policy, groups, cfg.env.max_steps)["episode_reward"]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from game_checks import assert_wrapper_groups_as_our_env
 from mpe2 import simple_push_v3
 from pettingzoo.test import parallel_api_test
-from torchrl.envs import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe_marl.envs import ParticleEnv, ParticleSimulator, parallel_env
@@ -209,17 +209,4 @@ def test_pettingzoo_adapter_passes_parallel_api_test(kwargs: dict, action_format
 
 @pytest.mark.parametrize("kwargs", [{}, LEADER], ids=["mpe2", "leader"])
 def test_torchrl_pettingzoo_wrapper_groups_as_our_env(kwargs: dict) -> None:
-    wrapped = PettingZooWrapper(env=parallel_env("push", **kwargs))
-    ours = ParticleEnv("push", num_envs=1, **kwargs)
-    assert list(wrapped.group_map) == list(ours.group_map)
-    check_env_specs(wrapped)
-    torch.manual_seed(0)
-    rollout = wrapped.rollout(10)
-    for group in ours.group_map:
-        assert (
-            rollout[group, "observation"].shape[-2:]
-            == ours.observation_spec[group, "observation"].shape[-2:]
-        )
-        assert (
-            rollout[group, "action"].shape[-2:] == ours.full_action_spec[group, "action"].shape[-2:]
-        )
+    assert_wrapper_groups_as_our_env("push", **kwargs)

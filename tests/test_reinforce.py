@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from app_config import compose_config, steps_of
+from app_config import compose_config, random_policy_reward, steps_of
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.algorithms import Reinforce
@@ -15,7 +15,6 @@ from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
-from torchrl_safe_marl.training.metrics import evaluate
 
 TINY = [
     "algo=reinforce",
@@ -144,12 +143,5 @@ def test_reinforce_beats_the_random_policy_on_navigation(tmp_path: Path) -> None
     ]
     cfg = compose_config(overrides, tmp_path)
     trained = train(cfg)["episode_reward"]
-
-    eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
-    action_spec = eval_env.full_action_spec
-
-    def random_policy(td):
-        return td.update(action_spec.rand())
-
-    baseline = evaluate(eval_env, random_policy, "agents", cfg.env.max_steps)["episode_reward"]
+    baseline = random_policy_reward(cfg)
     assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"

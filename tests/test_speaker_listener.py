@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from game_checks import assert_wrapper_groups_as_our_env
 from mpe2 import simple_speaker_listener_v4
 from pettingzoo.test import parallel_api_test
-from torchrl.envs import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe_marl.envs import ParticleEnv, ParticleSimulator, parallel_env
@@ -173,17 +172,4 @@ def test_rgb_array_render_draws_the_world() -> None:
 
 
 def test_torchrl_pettingzoo_wrapper_groups_as_our_env() -> None:
-    wrapped = PettingZooWrapper(env=parallel_env("speaker_listener", action_format="mpe"))
-    ours = ParticleEnv("speaker_listener", num_envs=1, action_format="mpe")
-    assert list(wrapped.group_map) == list(ours.group_map)
-    check_env_specs(wrapped)
-    torch.manual_seed(0)
-    rollout = wrapped.rollout(10)
-    for group in ours.group_map:
-        assert (
-            rollout[group, "observation"].shape[-1]
-            == ours.observation_spec[group, "observation"].shape[-1]
-        )
-        assert (
-            rollout[group, "action"].shape[-1] == ours.full_action_spec[group, "action"].shape[-1]
-        )
+    assert_wrapper_groups_as_our_env("speaker_listener", action_format="mpe")

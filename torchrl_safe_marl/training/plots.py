@@ -82,14 +82,7 @@ def plot_learning_curves(
     for label, value in (reference_lines or {}).items():
         ax.axhline(value, ls="--", lw=1, color="0.3")
         ax.text(ax.get_xlim()[0], value, f" {label}", va="bottom", fontsize=8)
-    ax.set_xlabel("env frames")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, "env frames", ylabel)
 
 
 def plot_tradeoff(
@@ -110,6 +103,11 @@ def plot_tradeoff(
     for label, runs in points.items():
         xs, ys = zip(*runs) if runs else ((), ())
         ax.scatter(xs, ys, label=f"{label} (n={len(runs)})", alpha=0.8)
+    return _save(fig, ax, path, xlabel, ylabel)
+
+
+def _save(fig: plt.Figure, ax: plt.Axes, path: Path, xlabel: str, ylabel: str) -> Path:
+    """Label, grid and legend ``ax``, and write ``fig`` as a PNG at ``path``."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
