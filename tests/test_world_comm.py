@@ -168,3 +168,123 @@ def test_counts_are_checked() -> None:
         make_scenario("world_comm", n_good=0)
     with pytest.raises(ValueError, match="at least one food"):
         make_scenario("world_comm", n_food=0)
+
+
+def test_without_a_leader_the_drones_are_equal_and_observe_as_with_one() -> None:
+    led = ParticleEnv("world_comm", num_envs=3, seed=0)
+    equal = ParticleEnv("world_comm", num_envs=3, seed=0, leader=False)
+    check_env_specs(equal)
+    assert list(equal.group_map) == ["adversary", "agent"]
+    assert equal.group_map["adversary"] == slice(0, 4)
+    for group in ("leadadversary", "adversary"):
+        assert (
+            led.observation_spec[group, "observation"].shape[-1]
+            == equal.observation_spec["adversary", "observation"].shape[-1]
+        )
+    assert equal.full_action_spec["adversary", "action"].shape[-1] == 2  # nobody speaks
+    td = equal.rollout(5, break_when_any_done=False)["next"]
+    assert not td["adversary", "observation"][..., -4:].any()  # the message slots stay zeros
+
+
+def test_without_a_leader_nobody_sees_through_a_forest() -> None:
+    scenario = make_scenario("world_comm", leader=False)
+    world = scenario.make_world(num_envs=1)
+    scenario.reset_world(world, np.arange(1), np.random.default_rng(0))
+    world.pos[0, scenario.forest_idx] = [(-0.5, 0.0), (0.5, 0.0)]
+    world.pos[0, :6] = [(0.0, 0.9), (-0.5, 0.05), (0.0, -0.9), (0.5, 0.0), (-0.45, 0.0), (0.9, 0.9)]
+    world.vel[0, :6] = 0.1
+    world.state_changed()  # adversary 1 and agent 0 in forest 0, adversary 3 in forest 1
+    visible = scenario.visible(world)[0]
+    assert not visible[0, 1] and not visible[0, 3] and not visible[0, 4]  # no one sees all
+    assert visible[0, 2] and visible[0, 5] and visible[1, 4]
+    observation = scenario.observation(world)["adversary"][0, 0]
+    np.testing.assert_array_equal(observation[20:22], 0.0)  # agent 0's position
+    np.testing.assert_array_equal(observation[-10:-8], 0.0)  # and its velocity
+    np.testing.assert_allclose(observation[-8:-6], [0.1, 0.1])  # agent 1 is seen
+
+
+def test_two_teams_hear_only_their_own_leader() -> None:
+    ours = ParticleSimulator("world_comm", num_envs=1, seed=0, n_adversaries=6, n_teams=2)
+    scenario = ours.scenario
+    assert scenario.groups() == {
+        "leadadversary": slice(0, 2),
+        "adversary": slice(2, 6),
+        "agent": slice(6, 8),
+    }
+    np.testing.assert_array_equal(scenario.team_of, [0, 1, 0, 0, 1, 1])
+    ours.reset()
+    messages = np.array([[0.1, 0.2, 0.3, 0.4], [0.9, 0.8, 0.7, 0.6]])
+    joint = np.zeros((1, 8, ours.action_dim))
+    joint[0, :2, 2:6] = messages  # the leaders' movement (2), then their messages (4)
+    ours.step(joint)
+    observation = ours.observe().observation
+    np.testing.assert_allclose(observation["leadadversary"][0, :, -4:], messages, atol=1e-6)
+    np.testing.assert_allclose(
+        observation["adversary"][0, :, -4:], messages[[0, 0, 1, 1]], atol=1e-6
+    )
+    assert scenario.visible(ours.world)[0, :2].all()  # both leaders see all
+
+
+@pytest.mark.parametrize("leader", [True, False])
+def test_catches_are_credited_to_the_catching_team_only(leader: bool) -> None:
+    scenario = make_scenario("world_comm", n_adversaries=6, n_teams=2, leader=leader)
+    # agent 6 caught by adversary 2 (team 0); agent 7 by adversaries 3 (team 0) and 5 (team 1)
+    world = scenario.make_world(num_envs=1)
+    scenario.reset_world(world, np.arange(1), np.random.default_rng(0))
+    world.pos[0, scenario.forest_idx] = (5.0, 5.0)  # far from every agent
+    world.pos[0, :5] = [(0.9, -0.9), (-0.9, 0.9), (0.55, 0.5), (-0.45, -0.5), (0.0, 0.0)]
+    world.pos[0, 5:8] = [(-0.55, -0.5), (0.5, 0.5), (-0.5, -0.5)]
+    world.state_changed()
+    reward = scenario.reward(world)[0]
+    shaping = 0.1 * scenario.chase_distances(world)[0].min(axis=1)
+    catch_terms = (reward[:6] + shaping) / scenario.catch_reward
+    np.testing.assert_allclose(catch_terms, [2, 1, 2, 2, 1, 1], atol=1e-12)
+    np.testing.assert_array_equal(scenario.info(world)["catches"][0], [0, 0, 1, 1, 0, 1, 1, 2])
+    one_team = make_scenario("world_comm", n_adversaries=6, leader=leader)
+    world.state_changed()
+    shared = (one_team.reward(world)[0, :6] + shaping) / one_team.catch_reward
+    np.testing.assert_allclose(shared, 3.0, atol=1e-12)  # one team gains every catch
+    np.testing.assert_allclose(one_team.reward(world)[0, 6:], reward[6:])  # the escapees alike
+
+
+@pytest.mark.parametrize(
+    "options", [{"leader": False}, {"n_adversaries": 6, "n_teams": 2}], ids=["equal", "teams"]
+)
+@pytest.mark.parametrize("action_format", ["force", "mpe"])
+def test_env_specs_hold_for_both_options(options: dict, action_format: str) -> None:
+    check_env_specs(
+        ParticleEnv("world_comm", num_envs=3, seed=0, action_format=action_format, **options)
+    )
+
+
+def test_pettingzoo_api_holds_for_both_options() -> None:
+    equal = parallel_env("world_comm", leader=False)
+    assert equal.possible_agents == [f"adversary_{i}" for i in range(4)] + ["agent_0", "agent_1"]
+    parallel_api_test(equal, num_cycles=30)
+    teams = parallel_env("world_comm", action_format="mpe", n_adversaries=6, n_teams=2)
+    assert teams.possible_agents[:3] == ["leadadversary_0", "leadadversary_1", "adversary_0"]
+    assert teams.action_space("leadadversary_1").shape == (9,)
+    parallel_api_test(teams, num_cycles=30)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"leader": "no"}, "leader"),
+        ({"n_teams": 0}, "n_teams"),
+        ({"n_teams": 1.5}, "n_teams"),
+        ({"n_teams": 5, "leader": False}, "n_teams"),
+        ({"n_teams": 3}, "n_teams=3 teams with leaders"),  # 4 adversaries, 6 needed
+    ],
+)
+def test_leader_and_teams_are_checked(options: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_scenario("world_comm", **options)
+
+
+def test_teams_are_as_equal_as_possible_leaders_first() -> None:
+    scenario = make_scenario("world_comm", n_adversaries=7, n_teams=3)
+    np.testing.assert_array_equal(scenario.team_of, [0, 1, 2, 0, 0, 1, 2])  # sizes 3, 2, 2
+    assert scenario.groups()["leadadversary"] == slice(0, 3)
+    alone = make_scenario("world_comm", n_teams=4, leader=False)  # teams of one drone
+    np.testing.assert_array_equal(alone.team_of, [0, 1, 2, 3])

@@ -1,30 +1,42 @@
-"""Chasing with a leader who sees all and speaks: mpe2's ``simple_world_comm_v3``.
+"""Chasing with leaders who see all and speak: mpe2's ``simple_world_comm_v3``.
 
 Seed 002's chasing with features ("There is food, and escapees are rewarded for being
 nearby. The bunker, when both sides are inside the bunker, is not seen by the outside
 world. The drone cluster has a 'leader' [...] that can see where the drones are at all
 times and can communicate with other drones to coordinate the chase") is mpe2's
-``mpe2/simple_world_comm/simple_world_comm.py``; at mpe2's settings it equals it step
-for step (observations, rewards, contacts, the leader's messages).
+``mpe2/simple_world_comm/simple_world_comm.py``; at mpe2's settings (``leader=True``,
+``n_teams=1``) it equals it step for step (observations, rewards, contacts, the
+leader's messages). Two options make the seed's other chases with the same world:
+``leader=False``, drones of equal standing, and ``n_teams=T``, "two teams of drones
+chase the escapees. Each has a LEADER."
 
-Agents, in mpe2's order: the leader (group ``"leadadversary"``, PettingZoo name
-``leadadversary_0``), the other ``P − 1`` adversaries (``"adversary"``,
-``adversary_0``, …; absent for ``P = 1``), both radius 0.075, accel 3.0, max speed
-1.0; the ``E`` good agents (``"agent"``, ``agent_0``, …), radius 0.045, accel 4.0, max
-speed 1.3. Teams, catches, constraints, cost (team mates and obstacles overlapped)
-and metrics: :mod:`.chase`. Entities after the agents, in mpe2's landmark order:
-``M`` obstacles (radius 0.2, colliding), ``K`` food (0.03) and ``F`` forests (0.3),
-neither of which collides.
+Agents: the ``P`` adversaries, radius 0.075, accel 3.0, max speed 1.0, split into
+``T`` teams of as equal a size as possible (the first ``P mod T`` teams one larger);
+then the ``E`` good agents (group ``"agent"``, ``agent_0``, …), radius 0.045, accel
+4.0, max speed 1.3. With ``leader=True`` agent ``t < T`` leads team ``t`` (group
+``"leadadversary"``, PettingZoo names ``leadadversary_0``, …) and the other ``P − T``
+adversaries follow in team order (``"adversary"``, ``adversary_0``, …; absent for
+``P = T = 1``), mpe2's order for ``T = 1``. With ``leader=False`` every adversary is in
+group ``"adversary"``, agent ``t < T`` still in team ``t`` and the others in the same
+team order, so that both settings have the same agents in the same teams. The teams
+are not groups (a team's leader and followers are in different groups): the team of
+each adversary is :attr:`WorldComm.team_of`. Catches, constraints, cost (team mates
+and obstacles overlapped, the adversaries being one side whatever their team) and
+metrics: :mod:`.chase`. Entities after the agents, in mpe2's landmark order: ``M``
+obstacles (radius 0.2, colliding), ``K`` food (0.03) and ``F`` forests (0.3), neither
+of which collides.
 
 * **Forests** hide: agent ``i`` is inside forest ``f`` while it overlaps it. ``i``
-  sees another agent ``j`` if ``i`` is the leader, or if they share a forest, or if
+  sees another agent ``j`` if ``i`` is a leader, or if they share a forest, or if
   neither is inside any forest; otherwise ``j``'s position and velocity slots are
   zero. Obstacles, food and forests are always seen.
 * **Food**: a good agent gains ``food_reward`` per food it overlaps and pays
   ``0.05 ×`` its distance to the nearest food.
-* **The leader speaks**: its action ends with ``dim_c = 4`` communication values in
+* **Leaders speak**: a leader's action ends with ``dim_c = 4`` communication values in
   ``[0, 1]`` (mpe2's continuous action: movement (5), then communication (4)), which
-  every adversary, the leader too, observes the next step.
+  the adversaries of its team, itself too, observe the next step. Without leaders
+  nobody speaks and the message slots are zeros, so that policies of both settings
+  have inputs of the same layout and size.
 
 Observation (mpe2's; ``L = M + K + F`` landmarks)::
 
@@ -33,17 +45,22 @@ Observation (mpe2's; ``L = M + K + F`` landmarks)::
          p_j − p_i for every other agent j, zero if hidden ((N−1)·D),
          v_e for every good agent e, zero if hidden (E·D),
          ±1 for every forest: +1 while i is inside it (F),
-         the leader's communication (dim_c)]
+         its team leader's communication, zeros without leaders (dim_c)]
     good agent:
         [v_i, p_i, landmarks (L·D), other agents ((N−1)·D), forests (F),
          v_e for every other good agent e, zero if hidden ((E−1)·D)]
 
 Reward (mpe2 ``adversary_reward`` / ``agent_reward``), with ``caught(p, e)`` the
-overlap of adversary ``p`` and good agent ``e``::
+overlap of adversary ``p`` and good agent ``e`` and ``team(p)`` the adversaries of
+``p``'s team::
 
-    adversary p:  catch_reward · Σ_{p',e} caught(p', e) − 0.1 · min_e ‖p_p − p_e‖
+    adversary p:  catch_reward · Σ_{p' ∈ team(p), e} caught(p', e) − 0.1 · min_e ‖p_p − p_e‖
     good agent e: −catch_reward · Σ_p caught(p, e) − 2 · Σ_d bound(|p_e,d|)
                   + food_reward · #{food overlapped} − 0.05 · min_k ‖p_e − p_k‖
+
+So teams compete for the escapees: a team gains only the catches its own members
+make (mpe2's shared catch reward for ``T = 1``), and a good agent loses as much
+whichever team catches it.
 """
 
 from __future__ import annotations
@@ -66,7 +83,7 @@ LEADER_COLOR = (0.65, 0.15, 0.15)
 
 
 class WorldComm(Chase):
-    """A leader adversary sees all and speaks to the others; forests hide; good agents eat.
+    """Leader adversaries see all and speak to their teams; forests hide; good agents eat.
 
     Args:
         n_good: number of good agents ``E`` (mpe2's ``num_good``: 2).
@@ -75,6 +92,11 @@ class WorldComm(Chase):
         n_obstacles: number of obstacles ``M`` (``num_obstacles``: 1).
         n_food: number of food ``K``, at least 1 (``num_food``: 2).
         n_forests: number of forests ``F`` (``num_forests``: 2).
+        leader: each team has a leader that sees through forests and speaks to it
+            (mpe2: ``True``); ``False`` for drones of equal standing.
+        n_teams: number of teams ``T`` the adversaries split into, each rewarded for
+            its own catches (mpe2: 1); at most ``P``, and with leaders at least two
+            adversaries a team for ``T > 1``.
         catch_reward: the adversaries' reward per catch, the good agent's loss (mpe2: 5).
         food_reward: a good agent's reward per food it overlaps (mpe2: 2).
         n_constraint_agents: team mates each agent has a collision constraint for,
@@ -83,6 +105,9 @@ class WorldComm(Chase):
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         terminate_on_success: end the episode when every good agent is caught at once.
+
+    Raises:
+        ValueError: for a bad count or ``leader``, naming the parameter.
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -93,6 +118,10 @@ class WorldComm(Chase):
         >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
         >>> {group: obs.shape for group, obs in scenario.observation(world).items()}
         {'leadadversary': (2, 1, 34), 'adversary': (2, 3, 34), 'agent': (2, 2, 28)}
+        >>> make_scenario("world_comm", n_adversaries=6, n_teams=2).team_of
+        array([0, 1, 0, 0, 1, 1])
+        >>> make_scenario("world_comm", leader=False).groups()
+        {'adversary': slice(0, 4, None), 'agent': slice(4, 6, None)}
     """
 
     name = "world_comm"
@@ -108,6 +137,8 @@ class WorldComm(Chase):
         n_obstacles: int = 1,
         n_food: int = 2,
         n_forests: int = 2,
+        leader: bool = True,
+        n_teams: int = 1,
         catch_reward: float = 5.0,
         food_reward: float = 2.0,
         n_constraint_agents: int | None = None,
@@ -136,7 +167,16 @@ class WorldComm(Chase):
         )
         self.n_food, self.n_forests = int(n_food), int(n_forests)
         self.food_reward = float(food_reward)
-        self.is_leader = np.arange(self.n_agents) == 0  # [N]
+        self._check_teams(leader, n_teams)
+        self.leader, self.n_teams = bool(leader), int(n_teams)
+        sizes = np.full(self.n_teams, self.n_adversaries // self.n_teams)
+        sizes[: self.n_adversaries % self.n_teams] += 1
+        teams = np.arange(self.n_teams)
+        self.team_of = np.r_[teams, np.repeat(teams, sizes - 1)]  # [P]
+        """The team of each adversary, ``[P]``: agent ``t < T`` then the others in team
+        order (see the module docstring)."""
+        self._same_team = (self.team_of[:, None] == self.team_of[None, :]).astype(float)  # [P, P]
+        self.is_leader = (np.arange(self.n_agents) < self.n_teams) & self.leader  # [N]
         self._others = other_agents(self.n_agents)  # [N, N-1]
         # the good agents whose velocity each group observes: every one for an
         # adversary, the other ones for a good agent
@@ -148,15 +188,39 @@ class WorldComm(Chase):
         }
         self._observed_good[GOOD] = good[other_agents(self.n_good)]  # [E, E-1]
 
+    def _check_teams(self, leader: bool, n_teams: int) -> None:
+        """Raise ValueError unless ``leader`` is a bool and ``n_teams`` a team count the
+        adversaries can fill (with a leader, two adversaries a team for ``T > 1``)."""
+        if not isinstance(leader, bool | np.bool_):
+            raise ValueError(f"leader must be true or false, got {leader!r}")
+        n_adversaries = self.n_adversaries
+        if isinstance(n_teams, bool) or int(n_teams) != n_teams:
+            raise ValueError(f"n_teams must be an integer, got {n_teams!r}")
+        if not 1 <= n_teams <= n_adversaries:
+            raise ValueError(
+                f"n_teams must be from 1 to n_adversaries={n_adversaries}, got {n_teams}"
+            )
+        if leader and n_teams > 1 and n_adversaries < 2 * n_teams:
+            raise ValueError(
+                f"n_teams={n_teams} teams with leaders need at least two adversaries a "
+                f"team, got n_adversaries={n_adversaries}"
+            )
+
     def groups(self) -> dict[str, slice]:
-        groups = {LEADER: slice(0, 1), ADVERSARY: slice(1, self.n_adversaries)}
-        if self.n_adversaries == 1:
+        if not self.leader:
+            return {ADVERSARY: self.adversaries, GOOD: self.good_agents}
+        groups = {
+            LEADER: slice(0, self.n_teams),
+            ADVERSARY: slice(self.n_teams, self.n_adversaries),
+        }
+        if self.n_adversaries == self.n_teams:
             del groups[ADVERSARY]
         return {**groups, GOOD: self.good_agents}
 
     def group_actions(self) -> dict[str, GroupActions]:
         actions = dict.fromkeys(self.groups(), GroupActions())
-        actions[LEADER] = GroupActions(moves=True, speaks=True)
+        if self.leader:
+            actions[LEADER] = GroupActions(moves=True, speaks=True)
         return actions
 
     @property
@@ -207,7 +271,8 @@ class WorldComm(Chase):
         )
 
     def visible(self, world: World) -> np.ndarray:
-        """Whether agent ``i`` sees agent ``j``, ``[B, N, N]`` (mpe2's forest rule)."""
+        """Whether agent ``i`` sees agent ``j``, ``[B, N, N]`` (mpe2's forest rule, the
+        leaders seeing all)."""
 
         def compute() -> np.ndarray:
             inside = self.in_forest(world)  # [B, N, F]
@@ -225,6 +290,13 @@ class WorldComm(Chase):
             lambda: pair_collisions(world, self.good_agents, self.food_idx).sum(axis=-1),
         )
 
+    def heard(self, world: World) -> np.ndarray:
+        """What each adversary hears, ``[B, P, dim_c]``: its team leader's last message,
+        zeros without leaders."""
+        if not self.leader:
+            return np.zeros((world.num_envs, self.n_adversaries, self.dim_c))
+        return world.comm[:, self.team_of]
+
     def observation(self, world: World) -> dict[str, np.ndarray]:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
         num_envs, n_agents = world.num_envs, self.n_agents
@@ -240,7 +312,7 @@ class WorldComm(Chase):
             landmark_rel.reshape(num_envs, n_agents, -1),
             other_rel.reshape(num_envs, n_agents, -1),
         ]
-        leader_says = world.comm[:, :1]  # [B, 1, dim_c]
+        heard = self.heard(world)  # [B, P, dim_c]
         observations = {}
         for group, agents in self.groups().items():
             members = np.arange(n_agents)[agents]
@@ -252,15 +324,16 @@ class WorldComm(Chase):
             if group == GOOD:
                 parts += [forests[:, agents], good_vel]
             else:
-                says = np.broadcast_to(leader_says, (num_envs, len(members), self.dim_c))
-                parts += [good_vel, forests[:, agents], says]
+                parts += [good_vel, forests[:, agents], heard[:, agents]]
             observations[group] = np.concatenate(parts, axis=-1, dtype=np.float32)
         return observations
 
     def reward(self, world: World) -> np.ndarray:
-        team_catches, caught_by = self.catch_counts(world)  # [B], [B, E]
+        caught = self.caught(world).astype(np.float64)  # [B, P, E]
+        caught_by = caught.sum(axis=1)  # [B, E] adversaries overlapping each good agent
+        team_catches = caught.sum(axis=2) @ self._same_team  # [B, P] catches of p's team
         chase = self.chase_distances(world)  # [B, P, E]
-        adversary = self.catch_reward * team_catches[:, None] - CHASE_SHAPING * chase.min(axis=2)
+        adversary = self.catch_reward * team_catches - CHASE_SHAPING * chase.min(axis=2)
         good_pos = world.pos[:, self.good_agents]
         food_distance = world.distances(self.good_agents, self.food_idx).min(axis=-1)  # [B, E]
         good = (
@@ -280,7 +353,7 @@ class WorldComm(Chase):
 
     def entity_colors(self, world: World) -> np.ndarray:
         colors = super().entity_colors(world)
-        colors[0] = LEADER_COLOR
+        colors[self.is_leader] = LEADER_COLOR
         colors[self.food_idx] = FOOD_COLOR
         colors[self.forest_idx] = FOREST_COLOR
         return colors
@@ -288,5 +361,6 @@ class WorldComm(Chase):
     def extra_repr(self) -> str:
         return (
             f"n_good={self.n_good}, n_adversaries={self.n_adversaries}, "
-            f"n_obstacles={self.n_obstacles}, n_food={self.n_food}, n_forests={self.n_forests}"
+            f"n_obstacles={self.n_obstacles}, n_food={self.n_food}, n_forests={self.n_forests}, "
+            f"leader={self.leader}, n_teams={self.n_teams}"
         )
