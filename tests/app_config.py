@@ -44,6 +44,20 @@ def steps_of(counters: dict) -> tuple[int, int]:
     return counters["frames"], counters["updates"]
 
 
+def learning_run(frames: int) -> list[str]:
+    """The overrides of a learning test's run: ``frames`` env frames, one evaluation on
+    200 worlds at the end, nothing logged."""
+    return [
+        f"collector.total_frames={frames}",
+        f"buffer.size={min(frames, 1_000_000)}",
+        f"eval.interval_frames={frames}",
+        "eval.episodes=200",
+        f"checkpoint.interval_frames={frames}",
+        "logger=none",
+        "progress_bar=false",
+    ]
+
+
 def random_policy_reward(cfg: DictConfig) -> float:
     """The evaluation reward of uniformly random actions on a run's evaluation worlds."""
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app_config import compose_config, random_policy_reward
+from app_config import compose_config, learning_run, random_policy_reward
 
 from torchrl_safe_marl.train import train
 
@@ -13,16 +13,7 @@ MARGIN = 15.0  # eval reward gain over the random policy that counts as learning
 
 
 def test_short_maddpg_run_beats_the_random_policy_on_navigation(tmp_path: Path) -> None:
-    overrides = [
-        f"collector.total_frames={FRAMES}",
-        "buffer.size=100000",
-        f"eval.interval_frames={FRAMES}",
-        "eval.episodes=200",
-        f"checkpoint.interval_frames={FRAMES}",
-        "logger=none",
-        "progress_bar=false",
-    ]
-    cfg = compose_config(overrides, tmp_path)
+    cfg = compose_config(learning_run(FRAMES), tmp_path)
     trained = train(cfg)["episode_reward"]
     baseline = random_policy_reward(cfg)
     assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"
@@ -34,17 +25,7 @@ SPEAKER_LISTENER_FRAMES = 30_000
 def test_short_maddpg_run_beats_the_random_policy_on_speaker_listener(tmp_path: Path) -> None:
     """Two groups of different sizes (the speaker says 3 values, the listener moves)
     trained together: the listener learns at least to head for the landmarks."""
-    overrides = [
-        "env=speaker_listener",
-        f"collector.total_frames={SPEAKER_LISTENER_FRAMES}",
-        "buffer.size=30000",
-        f"eval.interval_frames={SPEAKER_LISTENER_FRAMES}",
-        "eval.episodes=200",
-        f"checkpoint.interval_frames={SPEAKER_LISTENER_FRAMES}",
-        "logger=none",
-        "progress_bar=false",
-    ]
-    cfg = compose_config(overrides, tmp_path)
+    cfg = compose_config(["env=speaker_listener", *learning_run(SPEAKER_LISTENER_FRAMES)], tmp_path)
     trained = train(cfg)["episode_reward"]
     baseline = random_policy_reward(cfg)
     assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"

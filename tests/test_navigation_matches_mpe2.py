@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from game_checks import copy_mpe2_state
 from mpe2 import simple_spread_v4
 
 from torchrl_safe_marl.envs import ParticleSimulator
@@ -17,11 +18,7 @@ def _paired_envs(n_agents: int, seed: int, action_format: str, **local_options):
     ours = ParticleSimulator(
         "navigation", num_envs=1, action_format=action_format, n_agents=n_agents, **local_options
     )
-    world = reference.unwrapped.world
-    for index, entity in enumerate(world.agents + world.landmarks):
-        ours.world.pos[0, index] = entity.state.p_pos
-        ours.world.vel[0, index] = entity.state.p_vel
-    ours.world.state_changed()
+    copy_mpe2_state(reference, ours)
     return reference, ours
 
 

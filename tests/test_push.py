@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from game_checks import assert_wrapper_groups_as_our_env
+from game_checks import assert_wrapper_groups_as_our_env, copy_mpe2_state
 from mpe2 import simple_push_v3
 from pettingzoo.test import parallel_api_test
 from torchrl.envs.utils import check_env_specs
@@ -23,12 +23,9 @@ def _paired_envs(seed: int, action_format: str):
     reference = simple_push_v3.parallel_env(continuous_actions=True, max_cycles=25)
     reference.reset(seed=seed)
     ours = ParticleSimulator("push", num_envs=1, action_format=action_format)
+    copy_mpe2_state(reference, ours)
     world = reference.unwrapped.world
-    for index, entity in enumerate(world.agents + world.landmarks):
-        ours.world.pos[0, index] = entity.state.p_pos
-        ours.world.vel[0, index] = entity.state.p_vel
     ours.scenario.goal[0] = world.landmarks.index(world.agents[0].goal_a)
-    ours.world.state_changed()
     return reference, ours
 
 

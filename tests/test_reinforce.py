@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from app_config import compose_config, random_policy_reward, steps_of
+from app_config import compose_config, learning_run, random_policy_reward, steps_of
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.algorithms import Reinforce
@@ -132,16 +132,7 @@ def test_options_without_meaning_for_reinforce_fail_naming_the_key(
 
 @pytest.mark.slow
 def test_reinforce_beats_the_random_policy_on_navigation(tmp_path: Path) -> None:
-    overrides = [
-        "algo=reinforce",
-        f"collector.total_frames={LEARNING_FRAMES}",
-        f"eval.interval_frames={LEARNING_FRAMES}",
-        "eval.episodes=200",
-        f"checkpoint.interval_frames={LEARNING_FRAMES}",
-        "logger=none",
-        "progress_bar=false",
-    ]
-    cfg = compose_config(overrides, tmp_path)
+    cfg = compose_config(["algo=reinforce", *learning_run(LEARNING_FRAMES)], tmp_path)
     trained = train(cfg)["episode_reward"]
     baseline = random_policy_reward(cfg)
     assert trained > baseline + MARGIN, f"trained {trained:.1f} vs random {baseline:.1f}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from game_checks import assert_wrapper_groups_as_our_env
+from game_checks import assert_wrapper_groups_as_our_env, copy_mpe2_state
 from mpe2 import simple_speaker_listener_v4
 from pettingzoo.test import parallel_api_test
 from torchrl.envs.utils import check_env_specs
@@ -26,14 +26,9 @@ def _paired_envs(seed: int, action_format: str, warm_up: int = 0):
     ours = ParticleSimulator(
         "speaker_listener", num_envs=1, max_steps=40, action_format=action_format
     )
+    copy_mpe2_state(reference, ours)
     world = reference.unwrapped.world
-    for index, entity in enumerate(world.agents + world.landmarks):
-        ours.world.pos[0, index] = entity.state.p_pos
-        ours.world.vel[0, index] = entity.state.p_vel
-    for index, agent in enumerate(world.agents):
-        ours.world.comm[0, index] = agent.state.c
     ours.scenario.goal[0] = world.landmarks.index(world.agents[0].goal_b)
-    ours.world.state_changed()
     return reference, ours
 
 

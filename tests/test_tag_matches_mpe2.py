@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from game_checks import assert_cost_is_collisions, copy_mpe2_state
 from mpe2 import simple_tag_v4
 from pettingzoo.test import parallel_api_test
 from torchrl.envs.utils import check_env_specs
@@ -27,11 +27,7 @@ def _paired_envs(seed: int, action_format: str = "mpe", **counts):
         n_evaders=counts["num_good"],
         n_obstacles=counts["num_obstacles"],
     )
-    world = reference.unwrapped.world
-    for index, entity in enumerate(world.agents + world.landmarks):
-        ours.world.pos[0, index] = entity.state.p_pos
-        ours.world.vel[0, index] = entity.state.p_vel
-    ours.world.state_changed()
+    copy_mpe2_state(reference, ours)
     return reference, ours
 
 
@@ -159,10 +155,4 @@ def test_pettingzoo_names_and_spaces_are_mpe2s() -> None:
 
 def test_cost_is_the_collisions_of_team_mates_and_obstacles() -> None:
     env = ParticleEnv("tag", num_envs=16, seed=0, **PRESETS["5v3"], n_obstacles=4)
-    torch.manual_seed(0)
-    rollout = env.rollout(25, break_when_any_done=False)["next"]
-    seen = 0.0
-    for group in env.group_map:
-        torch.testing.assert_close(rollout[group, "cost"], rollout[group, "info", "collisions"])
-        seen += rollout[group, "cost"].sum().item()
-    assert seen > 0
+    assert_cost_is_collisions(env)

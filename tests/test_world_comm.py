@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from game_checks import assert_cost_is_collisions, copy_mpe2_state
 from mpe2 import simple_world_comm_v3
 from pettingzoo.test import parallel_api_test
 from torchrl.envs.utils import check_env_specs
@@ -21,11 +22,7 @@ def _paired_envs(seed: int):
     reference = simple_world_comm_v3.parallel_env(continuous_actions=True, max_cycles=25)
     reference.reset(seed=seed)
     ours = ParticleSimulator("world_comm", num_envs=1, action_format="mpe")
-    world = reference.unwrapped.world
-    for index, entity in enumerate(world.agents + world.landmarks):  # obstacles, food, forests
-        ours.world.pos[0, index] = entity.state.p_pos
-        ours.world.vel[0, index] = entity.state.p_vel
-    ours.world.state_changed()
+    copy_mpe2_state(reference, ours)  # landmarks: obstacles, food, forests
     return reference, ours
 
 
@@ -152,15 +149,7 @@ def test_pettingzoo_names_and_spaces_are_mpe2s() -> None:
 
 def test_cost_is_the_collisions_of_team_mates_and_obstacles() -> None:
     env = ParticleEnv("world_comm", num_envs=16, seed=0, n_adversaries=6, n_good=4, n_obstacles=3)
-    torch.manual_seed(0)
-    rollout = env.rollout(25, break_when_any_done=False)["next"]
-    seen = 0.0
-    for group in env.group_map:
-        torch.testing.assert_close(rollout[group, "cost"], rollout[group, "info", "collisions"])
-        seen += rollout[group, "cost"].sum().item()
-    per_agent = torch.cat([rollout[group, "cost"] for group in env.group_map], dim=-2)
-    torch.testing.assert_close(rollout["cost"], per_agent.sum(dim=-2))
-    assert seen > 0
+    assert_cost_is_collisions(env)
 
 
 def test_counts_are_checked() -> None:
