@@ -57,3 +57,21 @@ def test_an_unknown_env_parameter_is_a_config_error_naming_it(local_run: Path):
 def test_an_option_outside_the_world_is_refused_naming_it(local_run: Path):
     with pytest.raises(SystemExit, match=r"unknown option\(s\) \['algo'\]"):
         evaluate.main([f"checkpoint={local_run}", "algo.lr_actor=1"])
+
+
+def test_safety_overrides_reach_the_layer_a_policy_is_tested_behind(
+    local_run: Path, monkeypatch: pytest.MonkeyPatch
+):
+    built = []
+    build_safety = evaluate.builders.build_safety
+
+    def recording(cfg, env, *args, **kwargs):
+        built.append(cfg.safety)
+        return build_safety(cfg, env, *args, **kwargs)
+
+    monkeypatch.setattr(evaluate.builders, "build_safety", recording)
+    options = ["episodes=2", "plots=0", "layer=analytic"]
+    evaluate.main([f"checkpoint={local_run}", *options, "safety.iterations=2"])
+    assert [(layer.model, layer.iterations) for layer in built[-1:]] == [("analytic", 2)]
+    with pytest.raises(SystemExit, match=r"config error: .*iterations"):
+        evaluate.main([f"checkpoint={local_run}", *options, "safety.iterations=0"])

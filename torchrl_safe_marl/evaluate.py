@@ -19,6 +19,8 @@ or ``off``, without the layer the run trained behind: what has its policy itself
 The world it tests in takes the same ``env.*`` overrides as ``train`` (``env.n_agents=5``,
 ``env.n_obstacles=3``, ``env.spawn_apart=true``), merged into the run's own config:
 a policy with local observations can be tested on more agents than it trained with.
+``safety.*`` overrides change the layer it is tested behind, the run's own or the one
+``layer=`` adds (``safety.iterations=3``, ``safety.margin=0.05``).
 """
 
 from __future__ import annotations
@@ -66,21 +68,21 @@ TARGET_ACTOR_PREFIX = "target_actor_network_params."
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
-WORLD_OVERRIDES = ("env",)  # config groups of the run that an evaluation may change
+RUN_OVERRIDES = ("env", "safety")  # config groups of the run that an evaluation may change
 
 
 def parse_options(argv: list[str]) -> DictConfig:
-    """``key=value`` options over :data:`DEFAULTS`, and ``env.*`` overrides under ``world``;
-    unknown keys are an error naming them."""
+    """``key=value`` options over :data:`DEFAULTS`, and ``env.*`` and ``safety.*``
+    overrides under ``overrides``; unknown keys are an error naming them."""
     options = OmegaConf.from_dotlist(argv)
-    unknown = sorted(set(options) - set(DEFAULTS) - set(WORLD_OVERRIDES))
+    unknown = sorted(set(options) - set(DEFAULTS) - set(RUN_OVERRIDES))
     if unknown:
         raise SystemExit(
             f"unknown option(s) {unknown}; options are {sorted(DEFAULTS)} and "
-            f"{', '.join(group + '.*' for group in WORLD_OVERRIDES)} overrides of the run's config"
+            f"{', '.join(group + '.*' for group in RUN_OVERRIDES)} overrides of the run's config"
         )
-    world = {group: options.pop(group) for group in WORLD_OVERRIDES if group in options}
-    options = OmegaConf.merge(DEFAULTS, options, {"world": world})
+    overrides = {group: options.pop(group) for group in RUN_OVERRIDES if group in options}
+    options = OmegaConf.merge(DEFAULTS, options, {"overrides": overrides})
     if options.checkpoint is None:
         raise SystemExit("give the checkpoint to evaluate: checkpoint=PATH")
     if options.layer is False:  # YAML reads ``layer=off`` as false
@@ -90,8 +92,9 @@ def parse_options(argv: list[str]) -> DictConfig:
     return options
 
 
-def added_layer(cfg: DictConfig, env: EnvBase, layer: str) -> SafetyLayer:
-    """The app's safety layer with ``layer``'s model: ``analytic`` or a saved learned model."""
+def added_layer(cfg: DictConfig, env: EnvBase, layer: str, overrides: DictConfig) -> SafetyLayer:
+    """The app's safety layer with ``layer``'s model (``analytic`` or a saved learned
+    model), ``safety.*`` of ``overrides`` on top."""
     safety = compose_option("safety", "layer")
     if layer == "analytic":
         safety.model = "analytic"
@@ -101,6 +104,7 @@ def added_layer(cfg: DictConfig, env: EnvBase, layer: str) -> SafetyLayer:
         raise SystemExit(
             f"layer={layer!r}: give 'analytic', 'off' or the path of a constraint_model.pt"
         )
+    safety = OmegaConf.merge(safety, overrides.get("safety", {}))
     return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
 
 
@@ -207,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     adds_layer = options.layer not in (None, "off")
     cfg = OmegaConf.merge(
         cfg,
-        options.world,
+        options.overrides,
         {
             "eval": {"episodes": options.episodes},
             "env": {"constraints": bool(cfg.safety.enabled) or adds_layer},
@@ -225,7 +229,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         cause = next((line for line in lines if "size mismatch" in line), lines[0])
         raise SystemExit(
             "the checkpoint's networks do not fit the world of "
-            f"{OmegaConf.to_container(options.world)} (an observation that grows with the "
+            f"{OmegaConf.to_container(options.overrides)} (an observation that grows with the "
             f"agents needs local observations, env.num_agent_neighbors): {cause}"
         ) from None
     torch.manual_seed(options.seed)
@@ -238,7 +242,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         safety = None
     elif options.layer is not None:
         try:
-            safety = added_layer(cfg, env, str(options.layer))
+            safety = added_layer(cfg, env, str(options.layer), options.overrides)
+        except ConfigError as error:
+            raise SystemExit(f"config error: {error}") from None
         except CheckpointError as error:
             raise _unusable(error) from None
     max_steps = cfg.env.max_steps
