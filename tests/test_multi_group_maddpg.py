@@ -160,7 +160,7 @@ def test_each_group_acts_through_its_own_safety_layer(tmp_path: Path) -> None:
     layers = list(experiment.algorithm.safety)
     assert [layer.group for layer in layers] == ["adversary", "agent"][: len(layers)]
     batch = experiment.collect()
-    assert ("adversary", "action_raw") in batch.keys(True)
+    assert ("next", "adversary", "safety", "action_raw") in batch.keys(True)
     stats = experiment.train_round(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
 

@@ -79,16 +79,16 @@ def test_layer_writes_the_safe_action_and_keeps_the_raw_one(solver):
     td = crowded_td()
     raw = td["agents", "action"].clone()
     out = SafetyLayer(AnalyticConstraintModel(), solver=solver, soft=False)(td)
-    assert torch.equal(out["agents", "action_raw"], raw)
-    assert out["agents", "safety", "lambda"].shape == (16, 3, 2)
-    assert out["agents", "safety", "intervened"].shape == (16, 3, 1)
-    assert out["agents", "safety", "intervened"].dtype == torch.bool
-    assert out["agents", "safety", "correction"].shape == (16, 3, 1)
-    assert out["agents", "safety", "intervened"].any()
+    assert torch.equal(out["next", "agents", "safety", "action_raw"], raw)
+    assert out["next", "agents", "safety", "lambda"].shape == (16, 3, 2)
+    assert out["next", "agents", "safety", "intervened"].shape == (16, 3, 1)
+    assert out["next", "agents", "safety", "intervened"].dtype == torch.bool
+    assert out["next", "agents", "safety", "correction"].shape == (16, 3, 1)
+    assert out["next", "agents", "safety", "intervened"].any()
     if solver == "qp":  # each agent's own linearized constraints hold
         assert (linearized(out) <= 1e-5).all()
     if solver == "joint":  # the pair constraints hold for the joint action
-        assert (out["agents", "safety", "violation"] <= 1e-5).all()
+        assert (out["next", "agents", "safety", "violation"] <= 1e-5).all()
     assert (out["agents", "action"].abs() <= 1.0).all()
 
 
@@ -98,8 +98,8 @@ def test_layer_leaves_safe_actions_unchanged():
     raw = td["agents", "action"].clone()
     out = SafetyLayer(AnalyticConstraintModel())(td)
     assert torch.equal(out["agents", "action"], raw)
-    assert not out["agents", "safety", "intervened"].any()
-    assert torch.equal(out["agents", "safety", "lambda"], torch.zeros(16, 3, 2))
+    assert not out["next", "agents", "safety", "intervened"].any()
+    assert torch.equal(out["next", "agents", "safety", "lambda"], torch.zeros(16, 3, 2))
 
 
 @pytest.mark.parametrize(("n_agents", "n_constraints"), [(1, 1), (2, 1), (5, 4), (10, 9)])
@@ -108,7 +108,7 @@ def test_layer_works_for_any_number_of_agents_and_constraints(n_agents, n_constr
     td = crowded_td(n_agents, n_constraints, num_envs=4)
     out = SafetyLayer(AnalyticConstraintModel(), solver=solver)(td)
     assert out["agents", "action"].shape == (4, n_agents, 2)
-    assert out["agents", "safety", "lambda"].shape == (4, n_agents, n_constraints)
+    assert out["next", "agents", "safety", "lambda"].shape == (4, n_agents, n_constraints)
     assert torch.isfinite(out["agents", "action"]).all()
 
 
@@ -125,7 +125,7 @@ def test_closed_form_and_qp_layers_agree_with_one_interior_constraint():
     exact = SafetyLayer(solver="qp")(td.clone())
     torch.testing.assert_close(closed["agents", "action"], exact["agents", "action"])
     torch.testing.assert_close(
-        closed["agents", "safety", "lambda"], exact["agents", "safety", "lambda"]
+        closed["next", "agents", "safety", "lambda"], exact["next", "agents", "safety", "lambda"]
     )
 
 
@@ -179,7 +179,7 @@ def test_layer_with_a_learned_model_reads_the_observation():
     assert out["agents", "constraint_jacobian"].shape == (16, 3, 2, 2)
     jacobian = out["agents", "constraint_jacobian"]
     value = td["agents", "constraint"] + (jacobian * out["agents", "action"].unsqueeze(-2)).sum(-1)
-    assert (value[out["agents", "safety", "violation"].squeeze(-1) == 0] <= 1e-4).all()
+    assert (value[out["next", "agents", "safety", "violation"].squeeze(-1) == 0] <= 1e-4).all()
 
 
 def test_layer_uses_the_group_name_for_its_keys():
@@ -192,6 +192,21 @@ def test_layer_uses_the_group_name_for_its_keys():
 
 def test_layer_after_exploration_makes_exploration_safe():
     env = navigation()
+    policy = noisy_safe_policy(env, margin=0.1)
+    torch.manual_seed(0)
+    rollout = env.rollout(25, policy, break_when_any_done=False)
+    stored = rollout["agents", "action"]
+    # the stored action is the corrected one, the noisy one is kept as action_raw
+    assert not torch.equal(stored, rollout["next", "agents", "safety", "action_raw"])
+    assert (
+        (linearized(rollout) <= -0.1 + SOFT_TOL)
+        .logical_or(rollout["next", "agents", "safety", "violation"] > 0)
+        .all()
+    )
+
+
+def noisy_safe_policy(env: ParticleEnv, **layer_kwargs) -> TensorDictSequential:
+    """A linear actor, unit Gaussian noise and the layer, in that order."""
     spec = env.full_action_spec["agents", "action"]
     actor = TensorDictModule(
         nn.Sequential(
@@ -203,18 +218,22 @@ def test_layer_after_exploration_makes_exploration_safe():
     noise = AdditiveGaussianModule(
         spec, sigma_init=1.0, sigma_end=1.0, annealing_num_steps=1, action_key=("agents", "action")
     )
-    layer = SafetyLayer(AnalyticConstraintModel(), action_spec=spec, margin=0.1)
-    policy = TensorDictSequential(actor, noise, layer)
+    layer = SafetyLayer(AnalyticConstraintModel(), action_spec=spec, **layer_kwargs)
+    return TensorDictSequential(actor, noise, layer)
+
+
+def test_layer_in_a_collectors_policy_reports_where_the_transform_does():
+    env = navigation()
     torch.manual_seed(0)
-    rollout = env.rollout(25, policy, break_when_any_done=False)
-    stored = rollout["agents", "action"]
-    # the stored action is the corrected one, the noisy one is kept as action_raw
-    assert not torch.equal(stored, rollout["agents", "action_raw"])
-    assert (
-        (linearized(rollout) <= -0.1 + SOFT_TOL)
-        .logical_or(rollout["agents", "safety", "violation"] > 0)
-        .all()
-    )
+    collector = Collector(env, noisy_safe_policy(env, margin=0.1), frames_per_batch=80)
+    batch = next(iter(collector))
+    collector.shutdown()
+    transform_keys = safe_navigation().rollout(2)["next", "agents", "safety"].keys()
+    assert set(batch["next", "agents", "safety"].keys()) == set(transform_keys)
+    proposal = batch["next", "agents", "safety", "action_raw"]
+    moved = (batch["agents", "action"] != proposal).any(-1, keepdim=True)
+    assert moved.any()
+    assert torch.equal(moved, batch["next", "agents", "safety", "intervened"])
 
 
 # -------------------------------------------------------------------------- transform
@@ -361,3 +380,9 @@ def test_transform_makes_mpe_simple_spread_collide_less(solver):
     plain, safe = collisions(make(False)), collisions(make(True))
     assert plain >= 8
     assert safe <= 0.25 * plain
+
+
+def test_transform_refuses_a_layer_reporting_outside_next():
+    layer = SafetyLayer(AnalyticConstraintModel(), safety_key=("agents", "safety"))
+    with pytest.raises(ValueError, match=r"safety_key \('agents', 'safety'\) is not under 'next'"):
+        SafetyTransform(layer)

@@ -277,8 +277,8 @@ def _stored(env, rollout, *overrides: str):
 
 def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_one() -> None:
     env, rollout = _rollout_through_the_layer()
-    executed, raw = rollout["agents", "action"], rollout["agents", "action_raw"]
-    moved = rollout["agents", "safety", "intervened"].squeeze(-1)
+    executed, raw = rollout["agents", "action"], rollout["next", "agents", "safety", "action_raw"]
+    moved = rollout["next", "agents", "safety", "intervened"].squeeze(-1)
     assert moved.any()
     assert not torch.allclose(executed[moved], raw[moved])
     # the env stepped with the executed action: its velocity change follows a*, not ã
@@ -292,18 +292,19 @@ def test_safety_layer_in_the_policy_keeps_the_raw_action_and_executes_the_safe_o
 
 
 @pytest.mark.parametrize(
-    ("critic_action", "stored"), [("executed", "action"), ("proposed", "action_raw")]
+    ("critic_action", "stored"),
+    [("executed", ("agents", "action")), ("proposed", ("next", "agents", "safety", "action_raw"))],
 )
 def test_replay_buffer_stores_the_action_named_by_algo_critic_action(
-    critic_action: str, stored: str
+    critic_action: str, stored: tuple[str, ...]
 ) -> None:
     env, rollout = _rollout_through_the_layer()
-    assert rollout["agents", "safety", "intervened"].any()
+    assert rollout["next", "agents", "safety", "intervened"].any()
     keys = MADDPG.replay_keys(builders.groups_of(env))
     transitions = _stored(env, rollout, f"algo.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(
-        transitions["agents", "action"], rollout["agents", stored].reshape(-1, 3, 2)
+        transitions["agents", "action"], rollout[stored].reshape(-1, 3, 2)
     )
 
 
@@ -311,7 +312,7 @@ def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> N
     env, rollout = _rollout_through_the_layer()
     plain = _stored(env, rollout, "algo.correction_penalty=0")
     charged = _stored(env, rollout, "algo.correction_penalty=2.0")
-    correction = rollout["agents", "safety", "correction"].reshape(-1, 3, 1)
+    correction = rollout["next", "agents", "safety", "correction"].reshape(-1, 3, 1)
     assert (correction > 0).any()
     torch.testing.assert_close(
         charged["next", "agents", "reward"], plain["next", "agents", "reward"] - 2.0 * correction

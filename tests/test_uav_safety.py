@@ -162,13 +162,13 @@ def test_relinearized_action_satisfies_kkt_of_its_last_linearization(solver: str
     options = {"solver": solver, "soft": True, "rho": rho, "margin": 0.05, "tol": 1e-7}
     before_last = SafetyLayer(model, iterations=2, **options)(td.clone())
     last = SafetyLayer(model, iterations=3, **options)(td.clone())
-    assert (last["agents", "safety", "lambda"] > 0).any()
+    assert (last["next", "agents", "safety", "lambda"] > 0).any()
 
     # the last iterate solves the projection of ã linearized at the previous iterate
     point = before_last["agents", "action"]
     linearized = model(td.clone().set(("agents", "action"), point))
     jacobian = linearized["agents", "constraint_jacobian"]  # [B, N, K, A]
-    a_star, lam = last["agents", "action"], last["agents", "safety", "lambda"]
+    a_star, lam = last["agents", "action"], last["next", "agents", "safety", "lambda"]
     excess = (
         linearized["agents", "constraint_prediction"]
         + (jacobian * (a_star - point).unsqueeze(-2)).sum(-1)
@@ -231,7 +231,7 @@ def test_app_builds_the_analytic_layer_on_the_uav() -> None:
     assert layer.iterations == 2
     td = layer(TargetSeekingUAVController()(env.reset()))
     assert td["agents", "action"].shape == (2, 3, 2)
-    assert math.isfinite(td["agents", "safety", "correction"].sum().item())
+    assert math.isfinite(td["next", "agents", "safety", "correction"].sum().item())
 
 
 def test_app_fits_the_action_reading_learned_model_on_target_seeking_flights() -> None:

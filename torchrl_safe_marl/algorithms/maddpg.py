@@ -198,11 +198,11 @@ class MADDPG(Algorithm):
         policy learns to propose safe actions itself.
         """
         transitions = batch.select(*self.replay_keys(self.groups))
-        keys = batch.keys(True)
         for group in self.groups:
-            if self.critic_action == "proposed" and (group, "action_raw") in keys:
-                transitions.set((group, "action"), batch.get((group, "action_raw")))
-            correction = batch.get((group, "safety", "correction"), None)
+            proposal = batch.get(("next", group, "safety", "action_raw"), None)
+            if self.critic_action == "proposed" and proposal is not None:
+                transitions.set((group, "action"), proposal)
+            correction = batch.get(("next", group, "safety", "correction"), None)
             if self.correction_penalty and correction is not None:
                 reward = ("next", group, "reward")
                 penalized = transitions.get(reward) - self.correction_penalty * correction

@@ -9,16 +9,23 @@ its action ``ã`` by the closest action satisfying the linearized constraints,
 
 * :class:`SafetyLayer` is a TensorDict module appended to the policy after the
   exploration noise, ``TensorDictSequential(actor, noise, layer)``, so exploration is
-  safe too. It overwrites ``(group, "action")`` with ``a*`` and keeps ``ã`` as
-  ``(group, "action_raw")``: the env, the replay buffer and so the critic
-  ``Q(o, a)`` all see the executed action ``a*`` (Safe-MADDPG stores ``a*``); the
-  actor loss recomputes its own actions from the actor alone.
+  safe too. It overwrites ``(group, "action")`` with ``a*``: the env, the replay
+  buffer and so the critic ``Q(o, a)`` see the executed action ``a*`` (Safe-MADDPG
+  stores ``a*``; an algorithm may store ``ã`` instead); the actor loss recomputes its
+  own actions from the actor alone.
 * :class:`SafetyTransform` wraps the same layer as an inverse env transform, so any
   TorchRL env with a constraint key (or a ``constraint_fn``) is made safe without
   touching the policy. It rewrites the action on its way to ``env.step`` and, by
   default, writes ``a*`` back into the caller's action tensor, so that ``rollout``
   and collectors (hence the replay buffer and the critic) hold the executed action
   ``a*`` under ``(group, "action")`` rather than the policy's ``ã``.
+
+Both placements report the same entries at the same keys, ``("next", group,
+"safety", name)``: the proposal ``action_raw`` (``ã``), the multipliers ``lambda``,
+``intervened``, ``correction`` and ``violation``. They describe the transition the
+corrected action starts, as the reward does, and ``"next"`` is where a transform can
+add to a step's output; the module writes there too, and ``EnvBase.step`` keeps what
+its input already holds under ``"next"``.
 """
 
 from __future__ import annotations
@@ -45,9 +52,10 @@ from torchrl_safe_marl.safety.projection import (
     qp_projection,
 )
 
-__all__ = ["SOLVERS", "SafetyLayer", "SafetyTransform"]
+__all__ = ["REPORTS", "SOLVERS", "SafetyLayer", "SafetyTransform"]
 
 SOLVERS = ("closed_form", "qp", "joint")
+REPORTS = ("action_raw", "lambda", "intervened", "correction", "violation")  # under safety_key
 
 ConstraintFn = Callable[[TensorDictBase], tuple[Tensor, ...]]
 
@@ -68,14 +76,17 @@ class SafetyLayer(TensorDictModuleBase):
     which the tensordict already holds when there is no model. It writes
 
     * ``(group, "action")``: the corrected action ``a*`` (``[*, N, A]``),
-    * ``(group, "action_raw")``: the action it received ``ã``,
-    * ``(group, "safety", "lambda")``: the multipliers ``λ`` ``[*, N, K]``,
-    * ``(group, "safety", "intervened")``: whether the layer moved the action
-      beyond clipping it to the box, ``[*, N, 1]`` bool,
-    * ``(group, "safety", "correction")``: ``‖a* − ã‖`` ``[*, N, 1]``,
-    * ``(group, "safety", "violation")``: ``max_k [c_k + g_kᵀa* − C_k]⁺``
-      ``[*, N, 1]``, the linearized violation left (non-zero only when the
-      constraints cannot all be met).
+
+    and its reports under ``safety_key``, by default ``("next", group, "safety")``
+    (see the module docstring):
+
+    * ``action_raw``: the action it received ``ã``,
+    * ``lambda``: the multipliers ``λ`` ``[*, N, K]``,
+    * ``intervened``: whether the layer moved the action beyond clipping it to the
+      box, ``[*, N, 1]`` bool,
+    * ``correction``: ``‖a* − ã‖`` ``[*, N, 1]``,
+    * ``violation``: ``max_k [c_k + g_kᵀa* − C_k]⁺`` ``[*, N, 1]``, the linearized
+      violation left (non-zero only when the constraints cannot all be met).
 
     Placed after the exploration module in the policy, the executed, stored and
     critic-evaluated action is ``a*``; see the module docstring.
@@ -110,11 +121,11 @@ class SafetyLayer(TensorDictModuleBase):
             (only where the model reads the action, i.e. where the action acts
             nonlinearly; the ``"qp"`` solver then also holds each pair partner at its
             last iterate).
-        action_key, action_raw_key, constraint_key, jacobian_key, partner_key,
-        safety_key: the keys, by default ``(group, "action")``,
-            ``(group, "action_raw")``, ``(group, "constraint")``, the model's output
-            key or ``(group, "constraint_jacobian")``, ``(group, "constraint_partner")``
-            (read by ``"joint"``) and ``(group, "safety")``.
+        action_key, constraint_key, jacobian_key, partner_key, safety_key: the keys,
+            by default ``(group, "action")``, ``(group, "constraint")``, the model's
+            output key or ``(group, "constraint_jacobian")``,
+            ``(group, "constraint_partner")`` (read by ``"joint"``) and
+            ``("next", group, "safety")``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -128,7 +139,7 @@ class SafetyLayer(TensorDictModuleBase):
         >>> td = layer(td)
         >>> td["agents", "action"]
         tensor([[[0., 0.]]])
-        >>> td["agents", "action_raw"]
+        >>> td["next", "agents", "safety", "action_raw"]
         tensor([[[1., 0.]]])
     """
 
@@ -150,7 +161,6 @@ class SafetyLayer(TensorDictModuleBase):
         intervention_tol: float = 1e-6,
         iterations: int = 1,
         action_key: NestedKey | None = None,
-        action_raw_key: NestedKey | None = None,
         constraint_key: NestedKey | None = None,
         jacobian_key: NestedKey | None = None,
         partner_key: NestedKey | None = None,
@@ -174,7 +184,6 @@ class SafetyLayer(TensorDictModuleBase):
         self.max_iter = int(max_iter)
         self.intervention_tol = float(intervention_tol)
         self.action_key = _key(group, action_key, "action")
-        self.action_raw_key = _key(group, action_raw_key, "action_raw")
         self.constraint_key = _key(group, constraint_key, "constraint")
         if jacobian_key is None and constraint_model is not None:
             jacobian_key = constraint_model.out_keys[0]
@@ -186,12 +195,9 @@ class SafetyLayer(TensorDictModuleBase):
         self.linearizes_at_action = constraint_model is not None and self.action_key in list(
             constraint_model.in_keys
         )
-        safety = _key(group, safety_key, "safety")
-        safety = (safety,) if isinstance(safety, str) else tuple(safety)
-        self.lambda_key = (*safety, "lambda")
-        self.intervened_key = (*safety, "intervened")
-        self.correction_key = (*safety, "correction")
-        self.violation_key = (*safety, "violation")
+        safety = ("next", group, "safety") if safety_key is None else safety_key
+        self.safety_key = (safety,) if isinstance(safety, str) else tuple(safety)
+        self.report_keys = {name: (*self.safety_key, name) for name in REPORTS}
         if action_spec is not None:
             low, high = action_bounds_from_spec(action_spec, shared=True)
         self.register_buffer("thresholds", torch.as_tensor(thresholds, dtype=torch.float32))
@@ -211,11 +217,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.out_keys = [
             *model_out,
             self.action_key,
-            self.action_raw_key,
-            self.lambda_key,
-            self.intervened_key,
-            self.correction_key,
-            self.violation_key,
+            *self.report_keys.values(),
         ]
 
     def extra_repr(self) -> str:
@@ -308,12 +310,16 @@ class SafetyLayer(TensorDictModuleBase):
         if self.high is not None:
             clipped = torch.minimum(clipped, self.high.to(action.dtype))
         change = (out.action - clipped).norm(dim=-1, keepdim=True)
-        tensordict.set(self.action_raw_key, action)
+        reports = {
+            "action_raw": action,
+            "lambda": out.multipliers,
+            "intervened": change > self.intervention_tol,
+            "correction": (out.action - action).norm(dim=-1, keepdim=True),
+            "violation": out.violation.unsqueeze(-1),
+        }
         tensordict.set(self.action_key, out.action)
-        tensordict.set(self.lambda_key, out.multipliers)
-        tensordict.set(self.intervened_key, change > self.intervention_tol)
-        tensordict.set(self.correction_key, (out.action - action).norm(dim=-1, keepdim=True))
-        tensordict.set(self.violation_key, out.violation.unsqueeze(-1))
+        for name, value in reports.items():
+            tensordict.set(self.report_keys[name], value)
         return tensordict
 
     def _project_linearized(
@@ -364,14 +370,16 @@ class SafetyTransform(Transform):
     ``Q(o, a*)``. (This needs the transform to run in the process that steps the
     env: put it outside ``ParallelEnv``/``SerialEnv`` rather than inside a worker.)
 
-    The transform also reports, as observations of the next step,
-    ``("next", group, "safety", name)`` for ``name`` in ``action_raw`` (the policy's
-    ``ã``), ``lambda`` ``[*, N, K]``, ``intervened`` and ``correction`` ``[*, N, 1]``:
-    in a rollout the entry of step ``t`` describes the correction of the action
-    taken at ``t`` (zeros after a reset).
+    The transform reports what the layer does at the same keys as the layer in a
+    policy, ``("next", group, "safety", name)`` for ``name`` in :data:`REPORTS`
+    (``action_raw``, the policy's ``ã``; ``lambda`` ``[*, N, K]``; ``intervened``,
+    ``correction`` and ``violation`` ``[*, N, 1]``), declared as observations: in a
+    rollout the entry of step ``t`` describes the correction of the action taken at
+    ``t`` (zeros after a reset).
 
     Args:
-        layer: the safety layer (its keys, solver and thresholds are used).
+        layer: the safety layer (its keys, solver and thresholds are used); its
+            ``safety_key`` must lie under ``"next"``, where a transform can report.
 
     Keyword Args:
         constraint_fn: ``constraint_fn(tensordict) -> (c [*, N, K], jacobian [*, N, K, A]
@@ -410,13 +418,13 @@ class SafetyTransform(Transform):
         self.constraint_fn = constraint_fn
         self.num_constraints = num_constraints
         self.record_executed_action = record_executed_action
-        group = layer.group
-        self.report_keys = {
-            "action_raw": (group, "safety", "action_raw"),
-            "lambda": (group, "safety", "lambda"),
-            "intervened": (group, "safety", "intervened"),
-            "correction": (group, "safety", "correction"),
-        }
+        if layer.safety_key[0] != "next" or len(layer.safety_key) < 2:
+            raise ValueError(
+                f"the layer's safety_key {layer.safety_key} is not under 'next': a transform "
+                "can only add to a step's output"
+            )
+        # the same entries, as keys of the step's output (its "next")
+        self.report_keys = {name: key[1:] for name, key in layer.report_keys.items()}
         self._warned = False
 
     # -------------------------------------------------------------------- inverse path
@@ -432,9 +440,9 @@ class SafetyTransform(Transform):
                 use_model = False
             if partner and partner[0] is not None:
                 tensordict.set(self.layer.partner_key, partner[0])
-        policy_action = action.clone()
+        policy_action = action.clone()  # _record overwrites the caller's tensor with a*
         tensordict = self.layer.correct(tensordict, use_model=use_model)
-        tensordict.set(self.layer.action_raw_key, policy_action)
+        tensordict.set(self.layer.report_keys["action_raw"], policy_action)
         if self.record_executed_action:
             self._record(action, tensordict.get(self.layer.action_key))
         return tensordict
@@ -456,15 +464,8 @@ class SafetyTransform(Transform):
     # ------------------------------------------------------------------- forward path
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # ``tensordict`` is the copy the inverse path corrected
-        layer = self.layer
-        sources = {
-            "action_raw": layer.action_raw_key,
-            "lambda": layer.lambda_key,
-            "intervened": layer.intervened_key,
-            "correction": layer.correction_key,
-        }
-        for name, source in sources.items():
+        # ``tensordict`` is the copy the inverse path corrected: its reports move to the output
+        for name, source in self.layer.report_keys.items():
             value = tensordict.get(source, None)
             if value is not None:
                 next_tensordict.set(self.report_keys[name], value)
@@ -500,6 +501,7 @@ class SafetyTransform(Transform):
             keys["lambda"]: Unbounded((*lead, n_constraints), device=device),
             keys["intervened"]: Unbounded((*lead, 1), dtype=torch.bool, device=device),
             keys["correction"]: Unbounded((*lead, 1), device=device),
+            keys["violation"]: Unbounded((*lead, 1), device=device),
         }
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

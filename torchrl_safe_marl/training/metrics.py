@@ -116,7 +116,7 @@ def safety_stats(batch: TensorDictBase, group: str | Groups) -> dict[str, float]
     ``correction``: mean ‖a* − ã‖; ``infeasible``: share of agent-steps left with a
     linearized violation (the constraints could not all be met).
     """
-    layers = [batch.get((g, "safety"), None) for g in as_groups(group)]
+    layers = [batch.get(("next", g, "safety"), None) for g in as_groups(group)]
     layers = [safety for safety in layers if safety is not None]
     if not layers:
         return {}
