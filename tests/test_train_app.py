@@ -303,9 +303,7 @@ def test_replay_buffer_stores_the_action_named_by_algo_critic_action(
     keys = MADDPG.replay_keys(builders.groups_of(env))
     transitions = _stored(env, rollout, f"algo.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
-    torch.testing.assert_close(
-        transitions["agents", "action"], rollout[stored].reshape(-1, 3, 2)
-    )
+    torch.testing.assert_close(transitions["agents", "action"], rollout[stored].reshape(-1, 3, 2))
 
 
 def test_correction_penalty_charges_the_stored_reward_for_each_correction() -> None:
