@@ -195,6 +195,23 @@ class Scenario(ABC):
         return f"n_agents={self.n_agents}"
 
 
+class AdversariesFirst:
+    """Agent order of mpe2's games: the ``n_adversaries`` adversaries, then the good agents."""
+
+    n_adversaries: int
+    n_agents: int
+
+    @property
+    def adversaries(self) -> slice:
+        """Agent indices of the adversaries."""
+        return slice(0, self.n_adversaries)
+
+    @property
+    def good_agents(self) -> slice:
+        """Agent indices of the good agents."""
+        return slice(self.n_adversaries, self.n_agents)
+
+
 def non_negative(name: str, value: float) -> float:
     """``value`` as a float, checked to be ``≥ 0`` (a penalty weight).
 

@@ -24,7 +24,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints
+from torchrl_safe_marl.envs.scenarios.base import AdversariesFirst, Constraints
 from torchrl_safe_marl.envs.scenarios.constraints import pair_collisions
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
@@ -34,7 +34,7 @@ ADVERSARY, GOOD = "adversary", "agent"  # mpe2's agent names (adversary_0, agent
 Pair = tuple[float, float]  # a property of the adversaries, then of the good agents
 
 
-class Chase(ObstacleField):
+class Chase(AdversariesFirst, ObstacleField):
     """Adversaries chase good agents among ``M`` static obstacles.
 
     Args:
@@ -96,16 +96,6 @@ class Chase(ObstacleField):
         )
         self.terminate_on_success = terminate_on_success
         self._team_mates = self.is_adversary[:, None] == self.is_adversary[None, :]  # [N, N]
-
-    @property
-    def adversaries(self) -> slice:
-        """Agent indices of the adversaries."""
-        return slice(0, self.n_adversaries)
-
-    @property
-    def good_agents(self) -> slice:
-        """Agent indices of the good agents."""
-        return slice(self.n_adversaries, self.n_agents)
 
     def place_agents(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
         """Agents uniform in ``[-1, 1]``, obstacles in ``[-0.9, 0.9]`` (mpe2's boxes), all

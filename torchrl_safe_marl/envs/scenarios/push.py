@@ -45,6 +45,7 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import (
+    AdversariesFirst,
     Constraints,
     GroupActions,
     entity_layout,
@@ -57,7 +58,7 @@ from torchrl_safe_marl.envs.world import World
 ADVERSARY_COLOR = (0.75, 0.25, 0.25)  # mpe2 simple_push
 
 
-class Push(NeighbourConstraints):
+class Push(AdversariesFirst, NeighbourConstraints):
     """Good agents reach a goal only they know; adversaries push them off it.
 
     Args:
@@ -134,14 +135,6 @@ class Push(NeighbourConstraints):
         if self.leader:
             actions["leadadversary"] = GroupActions(moves=True, speaks=True)
         return actions
-
-    @property
-    def adversaries(self) -> slice:
-        return slice(0, self.n_adversaries)
-
-    @property
-    def good_agents(self) -> slice:
-        return slice(self.n_adversaries, self.n_agents)
 
     def make_world(self, num_envs: int) -> World:
         spec = entity_layout(
