@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
+    evaluated_runs,
     final,
     missing_seeds,
     run_sweep,
@@ -40,7 +41,7 @@ from sweeps import (  # noqa: E402
 )
 
 from torchrl_safe_marl.envs.scripted import NavigationController  # noqa: E402
-from torchrl_safe_marl.report import Run, find_runs, save_curves, summary_table  # noqa: E402
+from torchrl_safe_marl.report import Run, save_curves, summary_table  # noqa: E402
 from torchrl_safe_marl.training import builders  # noqa: E402
 from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
 
@@ -97,11 +98,6 @@ def main() -> None:
         default=None,
         help="read the evaluation logged at this many frames instead of the final one",
     )
-    parser.add_argument(
-        "--no-train",
-        action="store_true",
-        help="only read the sweeps under --out as they are, finished or not",
-    )
     args = parser.parse_args()
     extra = args.extra.split()
     for index, (label, overrides) in enumerate(SETTINGS.items()):
@@ -116,11 +112,7 @@ def main() -> None:
 
     rows, curves = [], {}
     for index, label in enumerate(SETTINGS):
-        runs = [
-            run
-            for run in find_runs(args.out / f"setting_{index}")
-            if "eval/episode_reward" in run.scalars
-        ]
+        runs = evaluated_runs(args.out / f"setting_{index}")
         finals = [reward_at(run, args.read_at) for run in runs]
         minutes = [training_minutes(run) for run in runs]
         frames = args.read_at or min(

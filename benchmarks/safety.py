@@ -39,7 +39,8 @@ lines; ``--part training`` only the MADDPG against Safe-MADDPG study.
 
 ``--reuse DIR`` takes the sweeps from ``DIR`` (an earlier ``--out``): only the seeds
 without a finished run there are trained (into their own ``seed_<seed>``
-directories), the finished runs are read back as they are.
+directories), the finished runs are read back as they are. ``--no-train`` trains
+nothing and tables what ``--reuse DIR`` (or ``--out``) holds, finished or not.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from scripted_layer import analytic_layer, scripted_table  # noqa: E402
 from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
+    evaluated_runs,
     final,
     mean_std,
     missing_seeds,
@@ -67,7 +69,7 @@ from sweeps import (  # noqa: E402
 )
 
 from torchrl_safe_marl import evaluate  # noqa: E402
-from torchrl_safe_marl.report import Run, find_runs  # noqa: E402
+from torchrl_safe_marl.report import Run  # noqa: E402
 from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
 
 ENVS = {
@@ -344,6 +346,8 @@ def main() -> None:
         for setting in settings:
             label = f"{env}, {setting}"
             sweep_dir = runs_dir / sweep_name(env, setting)
+            if args.no_train:
+                continue
             seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
             if not seeds:
                 print(f"[{label}] reusing {sweep_dir}")
@@ -360,10 +364,14 @@ def main() -> None:
         return
 
     results = [
-        Result(env, setting, find_runs(runs_dir / sweep_name(env, setting)))
+        Result(env, setting, evaluated_runs(runs_dir / sweep_name(env, setting)))
         for env in envs
         for setting in SETTINGS
     ]
+    empty = [f"{r.env}, {r.setting}" for r in results if not r.runs]
+    if empty:
+        print(f"no evaluated run yet in {runs_dir} for {empty}; the tables need every setting")
+        return
     print()
     print(table(results))
     print()

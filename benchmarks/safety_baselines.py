@@ -29,7 +29,8 @@ evaluation cost return and of the cumulative training cost.
         [--envs navigation,obstacles,uav] [--settings MADDPG,layer,...]
         [--out benchmarks/results/safety_baselines] [--reuse DIR] [--extra "..."]
 
-``--reuse DIR`` trains only the seeds without a finished run under ``DIR``.
+``--reuse DIR`` trains only the seeds without a finished run under ``DIR``;
+``--no-train`` trains nothing and tables the runs found, finished or not.
 ``python -m torchrl_safe_marl.report <sweep dirs>`` reads the same runs (its
 ``marl_eval.json`` holds the cost metrics).
 """
@@ -48,6 +49,7 @@ from safety import ENVS, SAFE, setting_overrides  # noqa: E402
 from sweeps import (  # noqa: E402
     ROOT,
     add_sweep_arguments,
+    evaluated_runs,
     final,
     mean_std,
     missing_seeds,
@@ -55,7 +57,7 @@ from sweeps import (  # noqa: E402
     training_minutes,
 )
 
-from torchrl_safe_marl.report import Run, find_runs  # noqa: E402
+from torchrl_safe_marl.report import Run  # noqa: E402
 from torchrl_safe_marl.training.plots import plot_learning_curves, plot_tradeoff  # noqa: E402
 
 COST_LIMITS = (0.25, 1.0)  # d: the bound on the episode's total cost
@@ -228,6 +230,8 @@ def main() -> None:
     for env in envs:
         for setting in settings:
             sweep_dir = runs_dir / sweep_name(env, setting)
+            if args.no_train:
+                continue
             seeds = missing_seeds(sweep_dir, args.seeds) if args.reuse else args.seeds
             if not seeds:
                 print(f"[{env}, {setting}] reusing {sweep_dir}")
@@ -235,11 +239,14 @@ def main() -> None:
             overrides = [*ENVS[env], *SETTINGS[setting](env), *budget, *args.extra.split()]
             run_sweep(f"{env}, {setting}", sweep_dir, overrides, seeds, args.jobs)
 
-    results = {
-        (env, setting): find_runs(runs_dir / sweep_name(env, setting))
-        for env in envs
-        for setting in settings
-    }
+    results = {}
+    for env in envs:
+        for setting in settings:
+            runs = evaluated_runs(runs_dir / sweep_name(env, setting))
+            if runs:
+                results[env, setting] = runs
+            else:
+                print(f"[{env}, {setting}] no evaluated run yet in {runs_dir}")
     print()
     print(table(results))
     print()

@@ -17,16 +17,29 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from torchrl_safe_marl.report import Run
+from torchrl_safe_marl.report import Run, find_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options every sweep benchmark takes: ``--seeds``, ``--jobs``, ``--extra``."""
+    """The options every sweep benchmark takes: ``--seeds``, ``--jobs``, ``--extra``,
+    ``--no-train``."""
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (joblib)")
     parser.add_argument("--extra", default="", help="extra Hydra overrides for every run")
+    parser.add_argument(
+        "--no-train",
+        action="store_true",
+        help="train nothing: table the runs found as they are, finished or not (safe to run "
+        "while a sweep is still training into the same directory)",
+    )
+
+
+def evaluated_runs(sweep_dir: Path) -> list[Run]:
+    """The runs of ``sweep_dir`` that logged an evaluation (a run still in its first
+    round has none, and no figure to table)."""
+    return [run for run in find_runs(sweep_dir) if "eval/episode_reward" in run.scalars]
 
 
 def missing_seeds(sweep_dir: Path, seeds: str) -> str:
