@@ -10,7 +10,7 @@ import torch
 from app_config import TINY_RUN, compose_config
 from tensordict import TensorDict
 
-from torchrl_safe_marl import report
+from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.algorithms import MADDPGLagrangian
 from torchrl_safe_marl.modules import make_actor, make_critic
 from torchrl_safe_marl.objectives import LagrangeMultiplier, MADDPGLagrangianLoss, MADDPGLoss
@@ -164,6 +164,9 @@ def test_tiny_lagrangian_run_trains_and_moves_the_multiplier(tmp_path: Path) -> 
 def test_lagrangian_with_the_safety_layer_composes(tmp_path: Path) -> None:
     stats = train(compose_config([*TINY, "algo=maddpg_lagrangian", "safety=layer"], tmp_path))
     assert torch.isfinite(torch.tensor(stats["cost_return"]))
+    options = [f"checkpoint={tmp_path}", "episodes=4", "plots=0"]
+    online = evaluate.main(options)["checkpoint"]["episode_reward"]
+    assert evaluate.main([*options, "actor=target"])["checkpoint"]["episode_reward"] != online
 
 
 @pytest.mark.parametrize(

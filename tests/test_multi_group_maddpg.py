@@ -126,6 +126,8 @@ def test_evaluate_plays_each_trained_group_against_a_random_one(tmp_path: Path, 
     assert {"checkpoint, random adversary", "checkpoint, random agent"} <= set(results)
     assert "adversary_episode_reward" in capsys.readouterr().out
     assert (tmp_path / "evaluation" / "trajectory_0.png").is_file()
+    target = evaluate.main([f"checkpoint={tmp_path}", "episodes=4", "plots=0", "actor=target"])
+    assert target["checkpoint"]["episode_reward"] != results["checkpoint"]["episode_reward"]
 
 
 def test_the_knn_critic_works_within_each_group(tmp_path: Path) -> None:

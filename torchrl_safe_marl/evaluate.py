@@ -108,13 +108,28 @@ def added_layer(cfg: DictConfig, env: EnvBase, layer: str, overrides: DictConfig
     return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
 
 
-def target_actor_state(state: dict, algo: str) -> dict[str, torch.Tensor]:
-    """The target actor's parameters in a checkpoint, keyed as the actor's state dict."""
+def target_actor_state(state: dict, algo: str, groups: list[str]) -> dict[str, torch.Tensor]:
+    """The target actors' parameters in a checkpoint, keyed as the actor's state dict.
+
+    One group's MADDPG loss holds them under ``target_actor_network_params.`` (the
+    Lagrangian one in its reward loss, ``reward_loss.``); several groups' under
+    ``group_losses.<group>.``, and the actor is then the groups' actors in turn
+    (``module.<index>.``).
+    """
     loss_state = state.get("loss", {})
+    if len(groups) == 1:
+        owner = "reward_loss." if algo == "maddpg_lagrangian" else ""
+        prefixes = {owner + TARGET_ACTOR_PREFIX: ""}
+    else:
+        prefixes = {
+            f"group_losses.{group}.{TARGET_ACTOR_PREFIX}": f"module.{index}."
+            for index, group in enumerate(groups)
+        }
     params = {
-        key.removeprefix(TARGET_ACTOR_PREFIX): value
+        renamed + key.removeprefix(prefix): value
         for key, value in loss_state.items()
-        if key.startswith(TARGET_ACTOR_PREFIX)
+        for prefix, renamed in prefixes.items()
+        if key.startswith(prefix)
     }
     if not params:
         raise SystemExit(f"actor=target: the {algo} checkpoint has no target actor")
@@ -237,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     groups = algorithm.teams
     actor, safety = algorithm.actor, algorithm.safety
     if options.actor == "target":
-        actor.load_state_dict(target_actor_state(state, cfg.algo.name))
+        actor.load_state_dict(target_actor_state(state, cfg.algo.name, list(algorithm.groups)))
     if options.layer == "off":
         safety = None
     elif options.layer is not None:
