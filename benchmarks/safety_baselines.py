@@ -14,8 +14,11 @@ A safety researcher judges a layer against what they would use instead. For each
 * with ``--settings`` also ``layer + Lagrangian``: the layer for the hard
   constraints it linearizes, λ for the cost that is left.
 
-It then prints, per env and setting (mean ± std over seeds): the final evaluation
-reward and cost return (the episode's total cost: collisions, and the UAV's ground
+It then prints, per env and setting (mean ± std over seeds): the final policy's
+evaluation reward under the scenario's own reward (every run's last checkpoint played
+again by ``evaluate`` on the same :data:`EVAL_EPISODES` fresh worlds, with the
+scenario's penalties of :data:`PENALTIES`: a shaped run's own evaluation prices
+collisions ×5 or ×20 and is not comparable), the final evaluation cost return (the episode's total cost: collisions, and the UAV's ground
 violations), the share of evaluation episodes with any cost, the cumulative cost of
 all training frames (the "collisions during learning" of Sheebaelhamd et al.), the
 final λ, the minutes per run; then the literature's expectation, checked against each
@@ -38,7 +41,11 @@ evaluation cost return and of the cumulative training cost.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
+import io
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -57,6 +64,7 @@ from sweeps import (  # noqa: E402
     training_minutes,
 )
 
+from torchrl_safe_marl import evaluate  # noqa: E402
 from torchrl_safe_marl.report import Run  # noqa: E402
 from torchrl_safe_marl.training.plots import plot_learning_curves, plot_tradeoff  # noqa: E402
 
@@ -69,6 +77,7 @@ PENALTIES = {
     "uav": {"env.collision_penalty": 10.0},
 }
 LAYER = "layer"
+EVAL_EPISODES, EVAL_SEED = 100, 12345
 FAR_FEWER, REWARD_TOLERANCE = 0.2, 0.1
 
 
@@ -103,13 +112,36 @@ def training_cost_per_episode(run: Run) -> float:
     return final(run, "train/cumulative_cost") / float(run.scalars["train/episodes"][1].sum())
 
 
+@functools.cache
+def common_reward(run_dir: Path, env: str) -> float:
+    """The final policy's evaluation episode reward under the scenario's own penalties."""
+    penalties = [f"{key}={value:g}" for key, value in PENALTIES[env].items()]
+    with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()):
+        results = evaluate.main(
+            [
+                f"checkpoint={run_dir}",
+                f"episodes={EVAL_EPISODES}",
+                f"seed={EVAL_SEED}",
+                "plots=0",
+                f"out={out}",
+                *penalties,
+            ]
+        )
+    return results["checkpoint"]["episode_reward"]
+
+
+def env_of(run: Run) -> str:
+    """The benchmark's env name of a run (its sweep directory's ``baseline_<env>_…``)."""
+    return run.path.parent.name.split("_")[1]
+
+
 def final_multiplier(run: Run) -> float:
     tag = "train/lagrange_multiplier"
     return final(run, tag) if tag in run.scalars else float("nan")
 
 
 MEASURES: dict[str, Callable[[Run], float]] = {
-    "eval_reward": lambda run: final(run, "eval/episode_reward"),
+    "eval_reward": lambda run: common_reward(run.path, env_of(run)),
     "eval_cost": lambda run: final(run, "eval/cost_return"),
     "eval_violation": lambda run: final(run, "eval/violation"),
     "train_cost": lambda run: final(run, "train/cumulative_cost"),
@@ -126,7 +158,7 @@ def values(runs: list[Run], measure: str) -> list[float]:
 def table(results: dict[tuple[str, str], list[Run]]) -> str:
     """Markdown table of every env and setting, mean ± std over seeds."""
     lines = [
-        "| env | setting | seeds | eval reward | eval cost return | unsafe eval episodes "
+        "| env | setting | seeds | eval reward (scenario's) | eval cost return | unsafe eval episodes "
         "| cumulative training cost | training cost / episode | final λ | minutes |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
