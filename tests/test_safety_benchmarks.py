@@ -1,4 +1,5 @@
-"""The measurements of benchmarks/safety_cost.py and the summaries of benchmarks/safety.py."""
+"""The measurements of benchmarks/safety_cost.py and the summaries of benchmarks/safety.py
+and benchmarks/safety_baselines.py."""
 
 from __future__ import annotations
 
@@ -11,9 +12,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import safety  # noqa: E402
+import safety_baselines  # noqa: E402
 import safety_cost  # noqa: E402
+from app_config import TINY_RUN, compose_config  # noqa: E402
 
+from torchrl_safe_marl import evaluate  # noqa: E402
 from torchrl_safe_marl.report import Run  # noqa: E402
+from torchrl_safe_marl.train import train  # noqa: E402
 
 TINY_ROUNDS = [
     "env.num_envs=4",
@@ -174,3 +179,17 @@ def test_run_sweep_trains_each_seed_into_its_own_directory(tmp_path) -> None:
     run_sweep("tiny", tmp_path, tiny, "1", jobs=1)
     assert (tmp_path / "seed_1" / "checkpoints" / "checkpoint_000000200.pt").is_file()
     assert missing_seeds(tmp_path, "0,1") == "0"
+
+
+def test_a_shaped_run_is_scored_under_the_scenarios_own_reward(tmp_path: Path) -> None:
+    run_dir = tmp_path / safety_baselines.sweep_name("navigation", "shaping ×20") / "seed_0"
+    overrides = ["collector.total_frames=400", "env.collision_penalty=20", "logger=none"]
+    train(compose_config([*TINY_RUN, *overrides], run_dir))
+    run = Run(run_dir, "shaping ×20", 0)
+    assert safety_baselines.env_of(run) == "navigation"
+    scored = safety_baselines.common_reward(run.path, "navigation")
+    options = [f"checkpoint={run_dir}", "episodes=100", "seed=12345", "plots=0"]
+    plain = evaluate.main([*options, "env.collision_penalty=1"])["checkpoint"]
+    shaped = evaluate.main(options)["checkpoint"]
+    assert scored == plain["episode_reward"]
+    assert plain["collisions"] > 0 and shaped["episode_reward"] < scored
