@@ -225,7 +225,8 @@ def noisy_safe_policy(env: ParticleEnv, **layer_kwargs) -> TensorDictSequential:
 def test_layer_in_a_collectors_policy_reports_where_the_transform_does():
     env = navigation()
     torch.manual_seed(0)
-    collector = Collector(env, noisy_safe_policy(env, margin=0.1), frames_per_batch=80)
+    policy = noisy_safe_policy(env, margin=0.1)
+    collector = Collector(env, policy, frames_per_batch=80, auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     transform_keys = safe_navigation().rollout(2)["next", "agents", "safety"].keys()
