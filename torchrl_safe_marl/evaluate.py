@@ -40,6 +40,7 @@ from torchrl.envs import EnvBase
 from torchrl_safe_marl.config_dir import compose_option
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.objectives import MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import CheckpointError, load_checkpoint
@@ -108,23 +109,26 @@ def added_layer(cfg: DictConfig, env: EnvBase, layer: str, overrides: DictConfig
     return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
 
 
-def target_actor_state(state: dict, algo: str, groups: list[str]) -> dict[str, torch.Tensor]:
+def target_actor_state(
+    state: dict, loss: torch.nn.Module, algo: str, groups: list[str]
+) -> dict[str, torch.Tensor]:
     """The target actors' parameters in a checkpoint, keyed as the actor's state dict.
 
-    One group's MADDPG loss holds them under ``target_actor_network_params.`` (the
-    Lagrangian one in its reward loss, ``reward_loss.``); several groups' under
-    ``group_losses.<group>.``, and the actor is then the groups' actors in turn
-    (``module.<index>.``).
+    Each group's are those of the first :class:`~.MADDPGLoss` acting for it inside
+    ``loss`` (the loss itself; the Lagrangian's reward loss; ``group_losses.<group>``),
+    under ``target_actor_network_params.``; with several groups the actor is the
+    groups' actors in turn (``module.<index>.``).
     """
     loss_state = state.get("loss", {})
-    if len(groups) == 1:
-        owner = "reward_loss." if algo == "maddpg_lagrangian" else ""
-        prefixes = {owner + TARGET_ACTOR_PREFIX: ""}
-    else:
-        prefixes = {
-            f"group_losses.{group}.{TARGET_ACTOR_PREFIX}": f"module.{index}."
-            for index, group in enumerate(groups)
-        }
+    owners: dict[str, str] = {}
+    for name, module in loss.named_modules():
+        if isinstance(module, MADDPGLoss):
+            owners.setdefault(module.tensor_keys.action[0], f"{name}." if name else "")
+    prefixes = {
+        owners[group] + TARGET_ACTOR_PREFIX: "" if len(groups) == 1 else f"module.{index}."
+        for index, group in enumerate(groups)
+        if group in owners
+    }
     params = {
         renamed + key.removeprefix(prefix): value
         for key, value in loss_state.items()
@@ -252,7 +256,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     groups = algorithm.teams
     actor, safety = algorithm.actor, algorithm.safety
     if options.actor == "target":
-        actor.load_state_dict(target_actor_state(state, cfg.algo.name, list(algorithm.groups)))
+        params = target_actor_state(state, algorithm.loss, cfg.algo.name, list(algorithm.groups))
+        actor.load_state_dict(params)
     if options.layer == "off":
         safety = None
     elif options.layer is not None:
