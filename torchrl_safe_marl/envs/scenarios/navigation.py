@@ -47,6 +47,7 @@ from torchrl_safe_marl.envs.scenarios.local_observation import (
     without_self,
 )
 from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
+from torchrl_safe_marl.envs.scenarios.observation_array import Offsets, Part, observation_array
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
@@ -181,30 +182,31 @@ class Navigation(NeighbourConstraints):
 
     def observation(self, world: World) -> np.ndarray:
         """mpe2 ``simple_spread`` ``Scenario.observation``, for every agent at once."""
+        return observation_array(self.observation_parts(world))
+
+    def observation_parts(self, world: World) -> list[Part]:
+        """The parts of :meth:`observation`, in order (:func:`.observation_array`)."""
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
         num_envs = world.num_envs
         landmarks = world.pos[:, self.landmark_slice]  # [B, L, D]
         local = self.local_observation
         if local.is_full:
-            landmark_rel = landmarks[:, None, :, :] - pos[:, :, None, :]  # [B, N, L, D]
-            other_rel = without_self(pos[:, None, :, :] - pos[:, :, None, :])  # [B, N, N-1, D]
+            landmark_rel = Offsets(landmarks, pos)  # [B, N, L·D]
+            other_rel = Offsets(pos, pos, self._others)  # [B, N, (N-1)·D]
             n_comm = self.n_agents - 1  # communication slots, aligned with the agent slots
         else:
             landmark_slots = local.landmark_slots(self.landmark_distances(world))
-            landmark_rel = landmark_slots.offsets(landmarks, pos)  # [B, N, S_l, D]
+            landmark_rel = landmark_slots.offsets(landmarks, pos).reshape(
+                num_envs, self.n_agents, -1
+            )
             agent_slots = local.agent_slots(self.other_agent_distances(world))
-            other_rel = agent_slots.relabel(self._others).offsets(pos, pos)  # [B, N, S_a, D]
+            other_rel = agent_slots.relabel(self._others).offsets(pos, pos)
+            other_rel = other_rel.reshape(num_envs, self.n_agents, -1)
             n_comm = agent_slots.n_slots
-        parts = [
-            vel,
-            pos,
-            landmark_rel.reshape(num_envs, self.n_agents, -1),
-            other_rel.reshape(num_envs, self.n_agents, -1),
-        ]
+        parts = [vel, pos, landmark_rel, other_rel]
         if self.include_comm:
             parts.append(np.zeros((num_envs, self.n_agents, 2 * n_comm)))
-        # float32, the env's dtype: one pass fewer than concatenating and converting
-        return np.concatenate(parts, axis=-1, dtype=np.float32)
+        return parts
 
     def reward(self, world: World) -> np.ndarray:
         global_reward = -self.coverage_distance(world)  # [B]

@@ -44,6 +44,7 @@ import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.observation_array import Offsets, Part
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
@@ -153,15 +154,16 @@ class Obstacles(ObstacleField, Navigation):
         world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
         world.vel[env_ids] = 0.0
 
-    def observation(self, world: World) -> np.ndarray:
+    def observation_parts(self, world: World) -> list[Part]:
+        """Navigation's parts, then the offsets to the obstacles."""
         obstacles, pos = world.pos[:, self.obstacle_idx], world.agent_pos  # [B, M, D], [B, N, D]
         if self.local_observation.is_full:
-            obstacle_rel = obstacles[:, None, :, :] - pos[:, :, None, :]  # [B, N, M, D]
+            obstacle_rel = Offsets(obstacles, pos)  # [B, N, M·D]
         else:
             slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
             obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
-        obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
-        return np.concatenate([super().observation(world), obstacle_rel], axis=-1, dtype=np.float32)
+            obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
+        return [*super().observation_parts(world), obstacle_rel]
 
     def collisions(self, world: World) -> np.ndarray:
         return world.memo(
