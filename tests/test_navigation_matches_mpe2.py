@@ -8,7 +8,7 @@ from game_checks import copy_mpe2_state
 from mpe2 import simple_spread_v4
 
 from torchrl_safe_marl.envs import ParticleSimulator
-from torchrl_safe_marl.envs.scenarios import observation_array
+from torchrl_safe_marl.envs.scenarios import observation_layout
 
 
 def _paired_envs(n_agents: int, seed: int, action_format: str, **local_options):
@@ -48,9 +48,9 @@ def _compare(
 def test_observation_and_reward_match_mpe2_for_mpe_actions(
     n_agents: int, seed: int, write_in_place: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Both ways of laying out the observation (:func:`.observation_array`) match."""
+    """Both ways of laying out the observation (:class:`.ObservationLayout`) match."""
     if write_in_place:  # the large-N path, here on a world small enough for mpe2
-        monkeypatch.setattr(observation_array, "DIRECT_WRITE_MIN_SIZE", 0)
+        monkeypatch.setattr(observation_layout, "IN_PLACE_MIN_SIZE", 0)
     reference, ours = _paired_envs(n_agents, seed, action_format="mpe")
     rng = np.random.default_rng(seed)
     actions = rng.uniform(0.0, 1.0, size=(25, n_agents, 5)).astype(np.float32)

@@ -224,6 +224,21 @@ def non_negative(name: str, value: float) -> float:
     return value
 
 
+def every_agent(values: np.ndarray, n_agents: int) -> np.ndarray:
+    """A value per world ``[B]`` as every agent's, a new float64 ``[B, N]``.
+
+    A metric of the whole world (coverage, success) in :meth:`Scenario.info`. A new
+    array rather than ``np.broadcast_to``'s view: the env converts it next, and
+    numpy copies a view with a zero stride several times slower.
+
+    Examples:
+        >>> every_agent(np.array([True, False]), 2)
+        array([[1., 1.],
+               [0., 0.]])
+    """
+    return np.repeat(np.asarray(values, dtype=np.float64)[:, None], n_agents, axis=1)
+
+
 def other_agents(n_agents: int) -> np.ndarray:
     """Indices of the other agents of each agent, in agent order, ``[N, N−1]``.
 

@@ -43,7 +43,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative, other_agents
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    every_agent,
+    non_negative,
+    other_agents,
+)
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
@@ -254,11 +259,10 @@ class Formation(ObstacleField):
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         degree = self.edges.sum(axis=-1)  # [B, N], at least 1 (spanning tree)
-        success = np.broadcast_to(self.formed(world)[:, None], (world.num_envs, self.n_agents))
         info = {
             "collisions": self.collisions(world).astype(np.float64),
             "distance": self.edge_error(world).sum(axis=-1) / np.maximum(degree, 1),
-            "success": success.astype(np.float64),
+            "success": every_agent(self.formed(world), self.n_agents),
         }
         if self.boundary is not None:
             info["out_of_bounds"] = self.out_of_bounds(world).astype(np.float64)

@@ -38,7 +38,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import entity_layout, non_negative, other_agents
+from torchrl_safe_marl.envs.scenarios.base import (
+    entity_layout,
+    every_agent,
+    non_negative,
+    other_agents,
+)
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
@@ -47,7 +52,7 @@ from torchrl_safe_marl.envs.scenarios.local_observation import (
     without_self,
 )
 from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
-from torchrl_safe_marl.envs.scenarios.observation_array import Offsets, Part, observation_array
+from torchrl_safe_marl.envs.scenarios.observation_layout import ObservationLayout
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
@@ -131,6 +136,7 @@ class Navigation(NeighbourConstraints):
             num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
         )
         self._others = other_agents(self.n_agents)  # [N, N-1], mpe2's observation order
+        self._full_layout: ObservationLayout | None = None  # made by the first observation
 
     @property
     def landmark_slice(self) -> slice:
@@ -182,30 +188,42 @@ class Navigation(NeighbourConstraints):
 
     def observation(self, world: World) -> np.ndarray:
         """mpe2 ``simple_spread`` ``Scenario.observation``, for every agent at once."""
-        return observation_array(self.observation_parts(world))
+        if not self.local_observation.is_full:
+            parts = self.local_observation_parts(world)
+            return np.concatenate(parts, axis=-1, dtype=np.float32)
+        if self._full_layout is None:
+            self._full_layout = self.full_observation_layout(world.n_entities)
+        return self._full_layout.evaluate(world)
 
-    def observation_parts(self, world: World) -> list[Part]:
-        """The parts of :meth:`observation`, in order (:func:`.observation_array`)."""
+    def full_observation_layout(self, n_entities: int) -> ObservationLayout:
+        """The full observation (module docstring) as rows of the world's state."""
+        agents = np.arange(self.n_agents)[:, None]
+        layout = ObservationLayout(self.n_agents, n_entities, self.dim_p)
+        layout.velocities(agents).positions(agents)
+        layout.positions(np.arange(self.n_agents, self.n_agents + self.n_landmarks), relative=True)
+        layout.positions(self._others, relative=True)
+        if self.include_comm:  # one slot of two per other agent
+            layout.zeros(self.n_agents - 1)
+        return layout
+
+    def local_observation_parts(self, world: World) -> list[np.ndarray]:
+        """The parts of the local observation, each ``[B, N, k]``, in order."""
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
-        num_envs = world.num_envs
+        num_envs, n_agents = world.num_envs, self.n_agents
         landmarks = world.pos[:, self.landmark_slice]  # [B, L, D]
         local = self.local_observation
-        if local.is_full:
-            landmark_rel = Offsets(landmarks, pos)  # [B, N, L·D]
-            other_rel = Offsets(pos, pos, self._others)  # [B, N, (N-1)·D]
-            n_comm = self.n_agents - 1  # communication slots, aligned with the agent slots
-        else:
-            landmark_slots = local.landmark_slots(self.landmark_distances(world))
-            landmark_rel = landmark_slots.offsets(landmarks, pos).reshape(
-                num_envs, self.n_agents, -1
-            )
-            agent_slots = local.agent_slots(self.other_agent_distances(world))
-            other_rel = agent_slots.relabel(self._others).offsets(pos, pos)
-            other_rel = other_rel.reshape(num_envs, self.n_agents, -1)
-            n_comm = agent_slots.n_slots
-        parts = [vel, pos, landmark_rel, other_rel]
+        landmark_slots = local.landmark_slots(self.landmark_distances(world))
+        landmark_rel = landmark_slots.offsets(landmarks, pos)  # [B, N, S_l, D]
+        agent_slots = local.agent_slots(self.other_agent_distances(world))
+        other_rel = agent_slots.relabel(self._others).offsets(pos, pos)  # [B, N, S_a, D]
+        parts = [
+            vel,
+            pos,
+            landmark_rel.reshape(num_envs, n_agents, -1),
+            other_rel.reshape(num_envs, n_agents, -1),
+        ]
         if self.include_comm:
-            parts.append(np.zeros((num_envs, self.n_agents, 2 * n_comm)))
+            parts.append(np.zeros((num_envs, n_agents, 2 * agent_slots.n_slots)))
         return parts
 
     def reward(self, world: World) -> np.ndarray:
@@ -218,11 +236,10 @@ class Navigation(NeighbourConstraints):
         return (self.landmark_distances(world).min(axis=1) < CAPTURE_RADIUS).all(axis=-1)
 
     def info(self, world: World) -> dict[str, np.ndarray]:
-        shape = (world.num_envs, self.n_agents)
         return {
             "collisions": self.collisions(world).astype(np.float64),
-            "distance": np.broadcast_to(self.coverage_distance(world)[:, None], shape),
-            "success": np.broadcast_to(self.covered(world)[:, None], shape).astype(np.float64),
+            "distance": every_agent(self.coverage_distance(world), self.n_agents),
+            "success": every_agent(self.covered(world), self.n_agents),
         }
 
     def terminated(self, world: World) -> np.ndarray:

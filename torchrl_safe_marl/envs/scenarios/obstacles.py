@@ -44,7 +44,7 @@ import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
-from torchrl_safe_marl.envs.scenarios.observation_array import Offsets, Part
+from torchrl_safe_marl.envs.scenarios.observation_layout import ObservationLayout
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
@@ -154,16 +154,18 @@ class Obstacles(ObstacleField, Navigation):
         world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
         world.vel[env_ids] = 0.0
 
-    def observation_parts(self, world: World) -> list[Part]:
-        """Navigation's parts, then the offsets to the obstacles."""
+    def full_observation_layout(self, n_entities: int) -> ObservationLayout:
+        """Navigation's, then ``p_o − p_i`` for every obstacle."""
+        layout = super().full_observation_layout(n_entities)
+        return layout.positions(self.obstacle_idx, relative=True)
+
+    def local_observation_parts(self, world: World) -> list[np.ndarray]:
+        """Navigation's parts, then the observed obstacles' offsets."""
         obstacles, pos = world.pos[:, self.obstacle_idx], world.agent_pos  # [B, M, D], [B, N, D]
-        if self.local_observation.is_full:
-            obstacle_rel = Offsets(obstacles, pos)  # [B, N, M·D]
-        else:
-            slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
-            obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
-            obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
-        return [*super().observation_parts(world), obstacle_rel]
+        slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
+        obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
+        obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
+        return [*super().local_observation_parts(world), obstacle_rel]
 
     def collisions(self, world: World) -> np.ndarray:
         return world.memo(

@@ -24,7 +24,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, GroupActions, Scenario
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    GroupActions,
+    Scenario,
+    every_agent,
+)
 from torchrl_safe_marl.envs.world import EntitySpec, World
 
 N_LANDMARKS = 3
@@ -124,9 +129,9 @@ class SpeakerListener(Scenario):
         success = distance < AGENT_SIZE + LANDMARK_SIZE
         return {
             "collisions": np.zeros(shape),
-            "distance": np.broadcast_to(distance[:, None], shape),
-            "success": np.broadcast_to(success[:, None], shape).astype(np.float64),
-            "centre_distance": np.broadcast_to(centre_distance[:, None], shape),
+            "distance": every_agent(distance, self.n_agents),
+            "success": every_agent(success, self.n_agents),
+            "centre_distance": every_agent(centre_distance, self.n_agents),
         }
 
     def entity_colors(self, world: World) -> np.ndarray:
