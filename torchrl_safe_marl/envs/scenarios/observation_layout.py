@@ -31,7 +31,7 @@ import numpy as np
 
 from torchrl_safe_marl.envs.world import World, as_slice
 
-IN_PLACE_MIN_SIZE = 2**18  # elements of the result from which blocks are written in place
+IN_PLACE_MIN_SIZE = 2**17  # elements of the result from which blocks are written in place
 
 
 @dataclass(frozen=True)
