@@ -34,6 +34,11 @@ from torchrl_safe_marl.envs.world import World, as_slice
 IN_PLACE_MIN_SIZE = 2**17  # elements of the result from which blocks are written in place
 
 
+def zero_row(n_entities: int) -> int:
+    """The row of zeros in ``Q = [p_0 … p_{E−1}, v_0 … v_{E−1}, 0]``: its last."""
+    return 2 * n_entities
+
+
 @dataclass(frozen=True)
 class _Block:
     """Slots ``start .. start + k`` of every agent: the positions or velocities of
@@ -52,7 +57,7 @@ class _Block:
     def q_rows(self, n_entities: int) -> np.ndarray:
         """The block's rows of ``Q = [p_0 … p_{E−1}, v_0 … v_{E−1}, 0]``, ``[N, k]``."""
         if self.kind == "zero":
-            return np.full_like(self.entities, 2 * n_entities)
+            return np.full_like(self.entities, zero_row(n_entities))
         return self.entities + (n_entities if self.kind == "velocity" else 0)
 
 
@@ -119,7 +124,7 @@ class ObservationLayout:
         block = _Block(self.n_slots, kind, entities.copy(), relative, shared)
         self._blocks.append(block)
         self.n_slots = block.stop
-        own = np.arange(n_agents)[:, None] if relative else 2 * self.n_entities  # p_i or 0
+        own = np.arange(n_agents)[:, None] if relative else zero_row(self.n_entities)  # p_i or 0
         rows = block.q_rows(self.n_entities)
         self._gather = np.concatenate([self._gather.reshape(n_agents, -1), rows], axis=1)
         self._subtract = np.concatenate(
