@@ -60,6 +60,11 @@ class _Block:
             return np.full_like(self.entities, zero_row(n_entities))
         return self.entities + (n_entities if self.kind == "velocity" else 0)
 
+    def subtracted_rows(self, n_entities: int) -> np.ndarray:
+        """The rows of ``Q`` each slot subtracts, ``[N, k]``: ``p_i``, or the zero row."""
+        own = np.arange(self.entities.shape[0])[:, None] if self.relative else zero_row(n_entities)
+        return np.broadcast_to(own, self.entities.shape)
+
 
 class ObservationLayout:
     """The slots of a full observation, as rows of the world's state.
@@ -89,7 +94,7 @@ class ObservationLayout:
         self.n_agents, self.n_entities, self.dim_p = n_agents, n_entities, dim_p
         self._blocks: list[_Block] = []
         self.n_slots = 0
-        # the small path's rows of Q, [N·S] each: the slots' rows, and p_i or 0 to subtract
+        # the small path's rows of Q, [N·S] each (made from the blocks by _append)
         self._gather = self._subtract = np.zeros(0, dtype=np.intp)
 
     def __repr__(self) -> str:
@@ -124,13 +129,11 @@ class ObservationLayout:
         block = _Block(self.n_slots, kind, entities.copy(), relative, shared)
         self._blocks.append(block)
         self.n_slots = block.stop
-        own = np.arange(n_agents)[:, None] if relative else zero_row(self.n_entities)  # p_i or 0
-        rows = block.q_rows(self.n_entities)
-        self._gather = np.concatenate([self._gather.reshape(n_agents, -1), rows], axis=1)
-        self._subtract = np.concatenate(
-            [self._subtract.reshape(n_agents, -1), np.broadcast_to(own, rows.shape)], axis=1
+        n_entities = self.n_entities
+        self._gather, self._subtract = (
+            np.concatenate([rows(block, n_entities) for block in self._blocks], 1).reshape(-1)
+            for rows in (_Block.q_rows, _Block.subtracted_rows)
         )
-        self._gather, self._subtract = self._gather.reshape(-1), self._subtract.reshape(-1)
         return self
 
     def evaluate(self, world: World) -> np.ndarray:
