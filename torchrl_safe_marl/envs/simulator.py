@@ -27,7 +27,8 @@ class Observation:
     scenario whose groups observe different things. ``constraints`` is ``None`` when they were not asked for
     (:meth:`ParticleSimulator.observe` with ``constraints=False``). ``cost`` ``[B, N]``
     is the scenario's safety cost (:meth:`.Scenario.cost`) of the state the last step
-    reached, zero in a world that has not stepped since its reset.
+    reached, zero in a world that has not stepped since its reset. ``goal`` ``[B, N, D]``
+    is each agent's own goal (:meth:`.Scenario.goals`), ``None`` where agents have none.
     """
 
     observation: np.ndarray | dict[str, np.ndarray]
@@ -36,6 +37,7 @@ class Observation:
     constraints: Constraints | None
     info: dict[str, np.ndarray]
     cost: np.ndarray
+    goal: np.ndarray | None = None
 
 
 class ParticleSimulator:
@@ -177,6 +179,9 @@ class ParticleSimulator:
         computed = self.constraints() if constraints else None
         position, velocity = world.agent_pos, world.agent_vel
         cost = scenario.cost(world)
+        goal = scenario.goals(world)
+        if goal is not None and copy:
+            goal = goal.copy()
         if not self.steps.all():
             cost = np.where(self.steps[:, None] > 0, cost, 0.0)
         return Observation(
@@ -186,6 +191,7 @@ class ParticleSimulator:
             constraints=computed,
             info=scenario.info(world),
             cost=cost,
+            goal=goal,
         )
 
     def constraints(self) -> Constraints:

@@ -14,6 +14,7 @@ key                                        shape            meaning
 ``(group, "constraint_jacobian")``         ``[B, n, K, A]`` ``∂c_k(s')/∂a`` (analytic scenarios)
 ``(group, "constraint_partner")``          ``[B, n, K]``    agent of the group a constraint couples to, or −1
 ``(group, "position")``, ``"velocity"``    ``[B, n, D]``    agent state
+``(group, "goal")``                        ``[B, n, D]``    the agent's own goal (where it has one)
 ``(group, "info", name)``                  ``[B, n, 1]``    metrics: collisions, distance, …
 ``(group, "cost")``                        ``[B, n, 1]``    safety cost: collisions, violations
 ``"cost"``                                 ``[B, 1]``       cost summed over all the agents
@@ -350,6 +351,8 @@ class ParticleEnv(EnvBase):
             "velocity": (obs.velocity, np.float32),
             "cost": (obs.cost[..., None], np.float32),
         }
+        if obs.goal is not None:
+            arrays["goal"] = (obs.goal, np.float32)
         if isinstance(obs.observation, np.ndarray):
             arrays["observation"] = (obs.observation, np.float32)
         if obs.constraints is not None:

@@ -184,6 +184,16 @@ class Scenario(ABC):
         """Whether each episode has ended by the task's own rule, ``[B]`` bool."""
         return np.zeros(world.num_envs, dtype=bool)
 
+    def goals(self, world: World) -> np.ndarray | None:
+        """Each agent's own goal position, ``[B, N, D]``, or ``None`` for a scenario
+        whose agents have none of their own (landmarks to share, a game).
+
+        The env publishes it as ``(group, "goal")`` beside ``position`` and
+        ``velocity``: what scripted controllers, ORCA and the plots read, whatever
+        the observation holds.
+        """
+        return None
+
     # ---- rendering -------------------------------------------------------------------
     def entity_colors(self, world: World) -> np.ndarray:
         """RGB colour in ``[0, 1]`` of each entity, ``[E, 3]`` (for rendering)."""

@@ -76,6 +76,10 @@ class TargetScenario(ObstacleField):
         """Vector from each agent to its target, ``[B, N, D]``."""
         return world.pos[:, self.target_slice] - world.agent_pos
 
+    def goals(self, world: World) -> np.ndarray:
+        """Each agent's target, ``[B, N, D]`` (a view of the world's state)."""
+        return world.pos[:, self.target_slice]
+
     def target_distance(self, world: World) -> np.ndarray:
         """Distance of every agent to its own target, ``[B, N]``."""
         return world.memo("target_distance", lambda: np.linalg.norm(self.to_target(world), axis=-1))
