@@ -7,12 +7,12 @@ Reads the curves of every run under the directories, logged with ``logger=tensor
 first sweep's). A run resumed in its own directory logged some frames twice (those
 after its last checkpoint); the value logged last counts. The report groups
 the runs by their overrides without ``seed``, and prints a markdown table of the final
-evaluation metrics (mean ± std over seeds per setting), with each team's reward where
-the runs logged one. Learning curves (mean with a ±1 std band over seeds) are saved
-as PNG next to the table (``report.md``), and every run's evaluations, cost metrics
-included, go to ``marl_eval.json`` in the layout of marl-eval
-(``env → task → algorithm → run → step → metric: [values]``), so that marl-eval or
-rliable can read the study.
+evaluation metrics (mean ± std over seeds per setting), with each team's reward and
+the per-agent reach and success rates where the runs logged them. Learning curves
+(mean with a ±1 std band over seeds) are saved as PNG next to the table
+(``report.md``), and every run's evaluations, cost metrics included, go to
+``marl_eval.json`` in the layout of marl-eval (``env → task → algorithm → run → step →
+metric: [values]``), so that marl-eval or rliable can read the study.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ FINAL_METRICS = (
     "eval/success",
     "eval/cost_return",
     "eval/violation",
+    "eval/safety_rate",
     "train/cumulative_cost",
 )
 # marl-eval's metric names for ours; "return" is the one its tools look for
@@ -46,9 +47,13 @@ MARL_EVAL_METRICS = {
     "eval/violation": "violation",
     "eval/collisions": "collisions",
     "eval/success": "success",
+    "eval/safety_rate": "safety_rate",
+    "eval/reach_rate": "reach_rate",
+    "eval/success_rate": "success_rate",
 }
 MARL_EVAL_ENV = "particle_world"
 TEAM_REWARD = "_episode_reward"  # eval/<team>_episode_reward, where the group holds several teams
+GOAL_RATES = ("eval/reach_rate", "eval/success_rate")  # logged where the agents have goals
 IGNORED_OVERRIDES = ("seed", "hydra.", "run_dir", "progress_bar")
 
 
@@ -208,11 +213,13 @@ def _value_at(
 
 
 def extra_metrics(runs: list[Run]) -> list[str]:
-    """The per-group and per-team evaluation rewards that any run logged (chasing:
-    pursuers, evaders), and the final distances (``eval/final_*``, e.g. the listener's
-    and the centre-of-landmarks heuristic's)."""
+    """The reach and success rates, where any run logged them (scenarios whose agents
+    have goals), then the per-group and per-team evaluation rewards that any run logged
+    (chasing: pursuers, evaders), and the final distances (``eval/final_*``, e.g. the
+    listener's and the centre-of-landmarks heuristic's)."""
     tags = {tag for run in runs for tag in run.scalars if tag.startswith("eval/")}
-    return sorted(tag for tag in tags if tag.endswith(TEAM_REWARD) or "/final_" in tag)
+    rates = [tag for tag in GOAL_RATES if tag in tags]
+    return rates + sorted(tag for tag in tags if tag.endswith(TEAM_REWARD) or "/final_" in tag)
 
 
 def save_curves(runs: list[Run], metric: str, path: Path) -> Path | None:

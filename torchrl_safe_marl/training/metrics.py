@@ -5,16 +5,22 @@ The env carries ``EpisodeSum`` totals (see :func:`~.builders.build_env`) and a
 The reported measures follow seed 003: **episode reward** is the reward summed over
 agents and steps; **distance** is the scenario's per-step distance metric averaged
 over the episode's steps (navigation: Σ over landmarks of the nearest agent's
-distance); **collisions** is the number of (agent, step) pairs in collision, summed
-over the agents of the episode; **final_distance** (and **final_<name>** for every
-other ``*distance`` metric of the scenario, e.g. speaker–listener's
-``centre_distance``) is its value at the episode's last step, averaged over agents;
-**cost_return** is the env's per-agent cost (collisions
-and boundary violations, see the scenarios) summed over agents and steps, the cost
-return of a constrained MDP; **violation** is 1 for an episode with any cost (the
+distance); **collisions** is the scenario's per-step ``collisions`` metric (the
+entities each agent overlaps that it must not) summed over agents and steps;
+**final_distance** (and **final_<name>** for every other ``*distance`` metric of the
+scenario, e.g. speaker–listener's ``centre_distance``) is its value at the episode's
+last step, averaged over agents; **cost_return** is the env's per-agent cost
+(collisions and boundary violations, see the scenarios) summed over agents and steps,
+the cost return of a constrained MDP; **violation** is 1 for an episode with any cost (the
 share of unsafe episodes, as a mean); **success** is the scenario's success flag at the
-episode's last step, averaged over agents; **episodes** is the number of episodes
-the means are over. Where the group holds several teams (chasing with
+episode's last step, averaged over agents; the per-agent rates of the swarm papers
+(GCBF, GCBF+): **safety_rate** is the share of the episode's agents never in a
+collision (their ``collisions`` summed over the episode is 0), **reach_rate** the share
+within their goal radius at the episode's last step (the scenario's per-agent
+``reached`` metric) and **success_rate** the share with both, the last two only for
+scenarios whose agents publish ``reached`` (those with per-agent goals) and over the
+agents of the groups that do; **episodes** is the number of episodes the means are
+over. Where the group holds several teams (chasing with
 ``group_map=all_in_one``), **<team>_episode_reward** is the reward summed over that
 team's agents and steps, since the sum over both teams of a game mixes the pursuers'
 gain with the evaders' loss; with several groups of agents (speaker and listener,
@@ -66,17 +72,25 @@ def episode_summaries(
     cost_return = sum(value.sum((-2, -1)) for value in per_agent("episode_cost").values())
     distance = torch.cat(list(per_agent("episode_distance").values()), -2)
     success = torch.cat(list(per_agent("info", "success").values()), -2)  # at the last step
+    collisions = per_agent("episode_collisions")
+    never_collided = {g: value == 0 for g, value in collisions.items()}  # group → [E, n_g, 1]
     summaries = {
         "episode_reward": sum(value.sum((-2, -1)) for value in reward.values()),
-        "collisions": sum(
-            value.sum((-2, -1)) for value in per_agent("episode_collisions").values()
-        ),
+        "collisions": sum(value.sum((-2, -1)) for value in collisions.values()),
         "cost_return": cost_return,
         "violation": (cost_return > 0).float(),
         "distance": distance.mean((-2, -1)) / steps,
         "success": success.mean((-2, -1)),
+        "safety_rate": torch.cat(list(never_collided.values()), -2).float().mean((-2, -1)),
         "length": steps,
     }
+    goal_groups = [g for g in groups if nxt.get((g, "info", "reached"), None) is not None]
+    if goal_groups:  # agents with goals of their own: at the last step, within its radius
+        reached = torch.cat([nxt.get((g, "info", "reached"))[done_mask] for g in goal_groups], -2)
+        reached = reached > 0  # [E, n, 1], n: the agents of goal_groups
+        safe = torch.cat([never_collided[g] for g in goal_groups], -2)  # [E, n, 1]
+        summaries["reach_rate"] = reached.float().mean((-2, -1))
+        summaries["success_rate"] = (reached & safe).float().mean((-2, -1))
     info_names = nxt.get((next(iter(groups)), "info")).keys()
     for name in (name for name in info_names if name.endswith("distance")):
         at_end = torch.cat(list(per_agent("info", name).values()), -2)  # at the last step
