@@ -5,11 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from torch.utils._python_dispatch import TorchDispatchMode  # records backward operators too
+from torch.utils._pytree import tree_flatten
 
 from torchrl_safe_marl.modules import (
     CentralizedCritic,
     IndependentCritic,
     KNNCritic,
+    critics,
     make_critic,
 )
 from torchrl_safe_marl.modules.critics import _align_leading
@@ -225,7 +228,8 @@ class _PerCallSearchKNNCritic(KNNCritic):
     """The KNN critic as it was before the loss shared its neighbours: a search per call.
 
     It broadcasts the positions to the actions, searches them with a full sort and
-    offers the loss no ``find_neighbours``, so that every critic call searches.
+    offers the loss no ``find_neighbours``, so that every critic call searches; it
+    gathers the neighbours found as the critic does.
     """
 
     find_neighbours = None
@@ -238,12 +242,8 @@ class _PerCallSearchKNNCritic(KNNCritic):
         distance = (position.unsqueeze(-2) - position.unsqueeze(-3)).pow(2).sum(-1)
         distance = distance.masked_fill(torch.eye(position.shape[-2], dtype=torch.bool), torch.inf)
         index = distance.argsort(dim=-1, stable=True)[..., : self.k]  # [*, N, k]
-        features = torch.cat([observation, action], -1)
-        n_agents, n_features = features.shape[-2:]
-        pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)
-        neighbour_features = pool.gather(-2, index.unsqueeze(-1).expand(*index.shape, n_features))
-        own = features if own_action is None else torch.cat([observation, own_action], -1)
-        return self.net(torch.cat([own, neighbour_features.flatten(-2)], -1))
+        searched = TensorDict({self.neighbour_index_key: index})
+        return super()._value(searched, observation, action, own_action)
 
 
 def _update(critic: KNNCritic, data: TensorDict, **loss_kwargs) -> dict[str, torch.Tensor]:
@@ -334,3 +334,126 @@ def test_knn_critic_alone_searches_the_neighbours_itself():
     given = data.clone()
     given[critic.neighbour_index_key] = critic.find_neighbours(data)
     assert torch.equal(critic(data.clone()).get(VALUE), critic(given).get(VALUE))
+
+
+class _PoolGatherKNNCritic(KNNCritic):
+    """The KNN critic as it gathered before: from a pool ``[*, N, N, F]`` of every agent's row."""
+
+    def _value(self, tensordict, observation, action, own_action):
+        index = tensordict.get(self.neighbour_index_key, None)
+        if index is None:
+            index = self.find_neighbours(tensordict)
+        index = _align_leading(index, action)  # [*, N, k]
+        features = torch.cat([observation, action], -1)  # [*, N, F]
+        n_agents, n_features = features.shape[-2:]
+        pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)
+        neighbour_features = pool.gather(-2, index.unsqueeze(-1).expand(*index.shape, n_features))
+        own = features if own_action is None else torch.cat([observation, own_action], -1)
+        return self.net(torch.cat([own, neighbour_features.flatten(-2)], -1))
+
+
+# leading dims of the observation and of the action: a batch [S], a batch of
+# sequences [S, T], and T joint actions for each of S observations (as the loss passes)
+_LAYOUTS = {"batch": ((4,), (4,)), "batch_time": ((4, 3), (4, 3)), "substituted": ((4,), (4, 3))}
+
+
+def _gather_case(n_agents: int, k: int, layout: str):
+    """A critic, its pool-gathering twin, and leaf observation and action requiring grad."""
+    observation_dims, action_dims = _LAYOUTS[layout]
+    critic = KNNCritic(N_OBS, N_ACT, n_agents, k=k)
+    reference = _PoolGatherKNNCritic(N_OBS, N_ACT, n_agents, k=k)
+    reference.load_state_dict(critic.state_dict())
+    generator = torch.Generator().manual_seed(n_agents)
+    observation = torch.randn(*observation_dims, n_agents, N_OBS, generator=generator)
+    action = torch.rand(*action_dims, n_agents, N_ACT, generator=generator) * 2 - 1
+    position = torch.randn(*observation_dims, n_agents, 2, generator=generator)
+    return critic, reference, observation.requires_grad_(), action.requires_grad_(), position
+
+
+def _knn_value(critic, observation, action, position) -> torch.Tensor:
+    data = TensorDict(
+        {
+            "agents": {"observation": observation, "action": action, "position": position},
+        },
+        batch_size=[],
+    )
+    return critic(data).get(VALUE)
+
+
+@pytest.mark.parametrize("layout", list(_LAYOUTS))
+@pytest.mark.parametrize(("n_agents", "k"), [(5, 2), (64, 6)])
+def test_knn_neighbour_gather_equals_the_pool_gather_in_values(n_agents, k, layout):
+    critic, reference, observation, action, position = _gather_case(n_agents, k, layout)
+    value = _knn_value(critic, observation, action, position)
+    assert value.shape == (*_LAYOUTS[layout][1], n_agents, 1)
+    assert torch.equal(value, _knn_value(reference, observation, action, position))
+
+
+@pytest.mark.parametrize("layout", list(_LAYOUTS))
+@pytest.mark.parametrize(("n_agents", "k"), [(5, 2), (64, 6)])
+def test_knn_neighbour_gather_equals_the_pool_gather_in_gradients(n_agents, k, layout):
+    critic, reference, observation, action, position = _gather_case(n_agents, k, layout)
+    weight = torch.randn(*_LAYOUTS[layout][1], n_agents, 1)  # a generic upstream gradient
+    gradients = {}
+    for module in (critic, reference):
+        value = _knn_value(module, observation, action, position)
+        gradients[module] = torch.autograd.grad((value * weight).sum(), [observation, action])
+    for gradient, expected in zip(gradients[critic], gradients[reference], strict=True):
+        assert gradient.abs().sum() > 0
+        torch.testing.assert_close(gradient, expected)
+
+
+class _LargestTensor(TorchDispatchMode):
+    """Records the most elements of any tensor an operator returns, forward and backward."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.numel = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for leaf in tree_flatten(out)[0]:
+            if isinstance(leaf, torch.Tensor):
+                self.numel = max(self.numel, leaf.numel())
+        return out
+
+
+def _largest_tensor_of_an_update(critic: KNNCritic, n_agents: int, batch: int) -> int:
+    """The largest tensor of the critic's forward and backward, neighbours given."""
+    data = _batch(n_agents, batch=batch)
+    data[critic.neighbour_index_key] = critic.find_neighbours(data)  # the search: N x N, apart
+    data["agents", "observation"].requires_grad_()
+    data["agents", "action"].requires_grad_()
+    with _LargestTensor() as probe:
+        critic(data).get(VALUE).sum().backward()
+    assert data["agents", "observation"].grad is not None
+    return probe.numel
+
+
+def test_largest_tensor_probe_sees_the_pool_of_the_pool_gather():
+    n_agents, batch = 256, 8
+    critic = _PoolGatherKNNCritic(N_OBS, N_ACT, n_agents, k=6)
+    assert _largest_tensor_of_an_update(critic, n_agents, batch) >= batch * n_agents**2
+
+
+def test_knn_critic_forward_and_backward_make_no_n_by_n_tensor_for_a_swarm():
+    n_agents, batch = 1024, 8
+    critic = KNNCritic(N_OBS, N_ACT, n_agents, k=6)
+    assert _largest_tensor_of_an_update(critic, n_agents, batch) < batch * n_agents**2
+
+
+def test_knn_search_in_chunks_equals_the_search_in_one_piece(monkeypatch):
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=40, k=5)
+    position = torch.randn(3, 2, 40, 3, generator=torch.Generator().manual_seed(0))
+    one_piece = critic.neighbours(position)
+    monkeypatch.setattr(critics, "_SEARCH_CHUNK_ELEMENTS", 7 * position.numel())  # 7 agents
+    assert torch.equal(critic.neighbours(position), one_piece)
+
+
+def test_knn_search_saves_nothing_for_backward():
+    critic = KNNCritic(N_OBS, N_ACT, n_agents=10, k=3)
+    position = torch.randn(4, 10, 2, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        critic.neighbours(position)
+    assert saved == []

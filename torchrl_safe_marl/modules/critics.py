@@ -57,6 +57,10 @@ __all__ = [
 ]
 
 
+# The most offsets ``[*, C, N, D]`` of one chunk of the neighbour search.
+_SEARCH_CHUNK_ELEMENTS = 1 << 25
+
+
 def _num_cells(num_cells: int | Sequence[int]) -> list[int]:
     if isinstance(num_cells, int):
         return [num_cells, num_cells]
@@ -320,9 +324,11 @@ class KNNCritic(_MultiAgentCritic):
     by position :math:`p`, in order of distance. The input size ``(k + 1)(O + A)``
     does not depend on ``N``; with ``share_params=True`` (the default) neither does
     the parameter count, and the same critic can be evaluated for any ``N > k``.
-    Neighbours are found for all agents at once with :func:`torch.topk` on the
-    pairwise distances and gathered in one batched call. A caller that evaluates
-    the critic several times on the same states finds them once with
+    Neighbours are found with :func:`torch.topk` on the pairwise distances, for as
+    many agents at once as a bounded chunk of memory holds, and their observations
+    and actions are gathered in one batched call that reads only the ``N k``
+    neighbour rows (no ``N x N`` tensor, forward or backward). A caller that
+    evaluates the critic several times on the same states finds them once with
     :meth:`find_neighbours` and passes them under ``neighbour_index_key``; without
     that entry the critic searches on every call.
 
@@ -440,6 +446,11 @@ class KNNCritic(_MultiAgentCritic):
     def neighbours(self, position: torch.Tensor) -> torch.Tensor:
         """Indices of each agent's ``k`` nearest other agents, nearest first: the search.
 
+        The squared distances ``[*, C, N]`` of a chunk of ``C`` agents are searched at
+        a time, ``C`` as large as a fixed number of offsets allows (all agents of a
+        small team at once); the index is the same for any chunking. It is computed
+        without autograd: an index has no gradient.
+
         Args:
             position (torch.Tensor): positions of shape ``[*, N, D]``.
 
@@ -448,11 +459,24 @@ class KNNCritic(_MultiAgentCritic):
         """
         n_agents = position.shape[-2]
         self._check_k(self.k, n_agents)
-        offsets = position.unsqueeze(-2) - position.unsqueeze(-3)  # [*, N, N, D]
-        distance = offsets.pow(2).sum(-1)  # [*, N, N], squared: same order
-        self_mask = torch.eye(n_agents, dtype=torch.bool, device=position.device)
+        # the offsets of one searching agent to all others, [*, N, D]
+        offsets_per_agent = max(1, position.numel())
+        chunk = max(1, _SEARCH_CHUNK_ELEMENTS // offsets_per_agent)  # searching agents a chunk
+        with torch.no_grad():  # an index has no gradient: keep no [*, N, N, D] for backward
+            parts = [
+                self._nearest(position[..., start : start + chunk, :], position, start)
+                for start in range(0, n_agents, chunk)
+            ]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, -2)
+
+    def _nearest(self, query: torch.Tensor, position: torch.Tensor, start: int) -> torch.Tensor:
+        """:meth:`neighbours` of the agents ``start ... start + C - 1``, ``query`` ``[*, C, D]``."""
+        offsets = query.unsqueeze(-2) - position.unsqueeze(-3)  # [*, C, N, D]
+        distance = offsets.pow(2).sum(-1)  # [*, C, N], squared: same order
+        agent = torch.arange(position.shape[-2], device=position.device)  # [N]
+        self_mask = agent[start : start + query.shape[-2]].unsqueeze(-1) == agent  # [C, N]
         distance = distance.masked_fill(self_mask, float("inf"))
-        return distance.topk(self.k, dim=-1, largest=False, sorted=True).indices
+        return distance.topk(self.k, dim=-1, largest=False, sorted=True).indices  # [*, C, k]
 
     def find_neighbours(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The neighbours of the positions of ``tensordict``, to pass under ``neighbour_index_key``.
@@ -477,11 +501,14 @@ class KNNCritic(_MultiAgentCritic):
             index = self.find_neighbours(tensordict)  # [*, N, k] on the positions' leading dims
         index = _align_leading(index, action)  # [*, S, N, k]: shared like the observation
         features = torch.cat([observation, action], -1)  # [*, N, F]
-        n_agents, n_features = features.shape[-2:]
-        pool = features.unsqueeze(-3).expand(*features.shape[:-2], n_agents, n_agents, n_features)
-        neighbour_features = pool.gather(
-            -2, index.unsqueeze(-1).expand(*index.shape, n_features)
-        )  # [*, N, k, F]
+        n_features = features.shape[-1]
+        # rows i k ... i k + k - 1 of the flat index are agent i's neighbours; gathering
+        # them along the agent dim makes no [*, N, N, F] pool, nor its dense gradient
+        flat_index = index.flatten(-2)  # [*, N k]
+        neighbour_features = features.gather(
+            -2, flat_index.unsqueeze(-1).expand(*flat_index.shape, n_features)
+        )  # [*, N k, F]
+        neighbour_features = neighbour_features.view(*index.shape, n_features)  # [*, N, k, F]
         if own_action is not None:
             own_features = torch.cat([observation, own_action], -1)
         else:
