@@ -438,14 +438,26 @@ def test_a_model_saved_before_action_input_existed_still_loads(tmp_path):
 # --------------------------------------------------------------- behaviour data and UAV fits
 
 
+def uav_state(observation: torch.Tensor) -> TensorDict:
+    """The state keys a UAV controller reads, from the UAV's full observation
+    ``[p (3), v (3), p_target (3), …]`` of single transitions ``[T, O]``."""
+    return TensorDict(
+        {
+            ("agents", "position"): observation[:, None, 0:3],
+            ("agents", "velocity"): observation[:, None, 3:6],
+            ("agents", "goal"): observation[:, None, 6:9],
+        },
+        [observation.shape[0]],
+    )
+
+
 def test_collect_transitions_takes_a_behaviour_policys_actions():
     env = ParticleEnv("uav", num_envs=4, n_agents=3, seed=0)
     data = collect_transitions(
         env, 4, steps_per_episode=5, seed=0, policy=TargetSeekingUAVController()
     )
-    expected = TargetSeekingUAVController()(
-        TensorDict({("agents", "observation"): data["observation"].unsqueeze(1)}, [data.shape[0]])
-    )["agents", "action"].squeeze(1)
+    expected = TargetSeekingUAVController()(uav_state(data["observation"]))["agents", "action"]
+    expected = expected.squeeze(1)
     torch.testing.assert_close(data["action"], expected)
     assert data["force_jacobian"].shape == (data.shape[0], 3, 3)
 
@@ -456,9 +468,7 @@ def test_collect_transitions_mixes_random_actions_into_the_behaviour():
     data = collect_transitions(
         env, 8, steps_per_episode=10, seed=0, policy=policy, random_fraction=0.5
     )
-    scripted = policy(
-        TensorDict({("agents", "observation"): data["observation"].unsqueeze(1)}, [data.shape[0]])
-    )["agents", "action"].squeeze(1)
+    scripted = policy(uav_state(data["observation"]))["agents", "action"].squeeze(1)
     kept = (data["action"] - scripted).abs().amax(-1) < 1e-6
     assert 0.35 < kept.float().mean() < 0.65
     assert (data["action"].abs() <= 1).all()

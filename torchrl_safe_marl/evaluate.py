@@ -1,8 +1,9 @@
 """Evaluate a checkpoint: ``python -m torchrl_safe_marl.evaluate checkpoint=PATH``.
 
 Runs ``episodes`` deterministic episodes (one per parallel world), prints a table of
-the metrics beside a uniformly random policy (on ``navigation``, the scripted
-reference controller; in games, each trained team against a random opponent), and
+the metrics beside a uniformly random policy (on ``navigation``, ``uav`` and
+``swarm``, a scripted reference controller that reads the state, so at any ``N``
+and with any observation; in games, each trained team against a random opponent), and
 saves trajectory plots (PNG) and optionally a GIF.
 
 Options (``key=value``): ``checkpoint`` (a checkpoint file or run directory),
@@ -39,7 +40,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.config_dir import compose_option
 from torchrl_safe_marl.envs.rendering import render_frame
-from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.envs.scripted import scripted_controller
 from torchrl_safe_marl.objectives import MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
@@ -279,10 +280,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             policies[f"checkpoint, random {team}"] = with_random_team(
                 policies["checkpoint"], env, group, members
             )
-    if cfg.env.scenario == "navigation":
-        policies["scripted"] = NavigationController(
-            cfg.env.get("n_landmarks") or cfg.env.n_agents, group=algorithm.agents.group
-        )
+    scripted = scripted_controller(cfg.env.scenario, cfg.env, algorithm.agents.group)
+    if scripted is not None:
+        policies["scripted"] = scripted
     results, rollouts = {}, {}
     for name, candidate in policies.items():
         env.set_seed(options.seed)
@@ -304,6 +304,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "violation",
         "distance",
         "success",
+        *(  # per-agent rates, where measured (reach and success: agents with goals)
+            rate
+            for rate in ("safety_rate", "reach_rate", "success_rate")
+            if rate in results["checkpoint"]
+        ),
         "length",
     ]
     metrics += sorted(key for key in results["checkpoint"] if key.startswith("final_"))
