@@ -26,7 +26,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from torchrl_safe_marl.envs.neighbours import NeighbourSearch, pairs_within, trees, use_tree
+
 _MIN_DISTANCE = 1e-9  # guards Δp/‖Δp‖ for coincident entities (mpe2 would return NaN)
+# Beyond a gap of CONTACT_REACH·k a pair's force k·softplus(−x/k) ≤ k·e^(−40) is below
+# 2^−53 of the force of a touching pair (k·ln 2): less than the float64 rounding of any
+# force in contact, so the pairs farther apart are left out of the sum.
+CONTACT_REACH = 40.0
 
 
 @dataclass
@@ -85,6 +91,11 @@ class World:
         contact_force: contact stiffness (mpe2: 1e2).
         contact_margin: softness of the contact (mpe2: 1e-3).
         dim_c: size of the communication state of each agent (mpe2: ``world.dim_c``).
+        neighbour_search: how contacts, collisions, constraints and local observations
+            find neighbours: ``"all_pairs"``, ``"tree"`` (k-d trees,
+            :mod:`.neighbours`) or ``"auto"`` (trees from
+            :data:`~.neighbours.TREE_MIN_POINTS` points a world on). The results are
+            the same either way, to float rounding.
 
     ``pos`` and ``vel`` are ``[B, E, D]`` arrays laid out batch-last in memory (views
     of ``[E, D, B]`` storage), which makes numpy's loops long on small worlds.
@@ -107,12 +118,14 @@ class World:
     contact_force: float = 1e2
     contact_margin: float = 1e-3
     dim_c: int = 0
+    neighbour_search: NeighbourSearch = "auto"
     pos: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
     vel: np.ndarray = field(init=False)  # [B, E, D], batch-last in memory
     comm: np.ndarray = field(init=False)  # [B, N, dim_c] what each agent last said
 
     def __post_init__(self) -> None:
         n_entities = len(self.entities.size)
+        use_tree(n_entities, self.neighbour_search)  # checks the mode
         if self.n_agents > n_entities:
             raise ValueError(f"n_agents={self.n_agents} exceeds the {n_entities} entities")
         # [B, E, D] views of batch-last storage [E, D, B]: numpy's elementwise loops then
@@ -178,10 +191,15 @@ class World:
 
         Follows ``World.get_collision_force`` in mpe2: the force on ``a`` from ``b`` is
         ``contact_force · (p_a − p_b)/‖p_a − p_b‖ · k·log(1 + exp(−(‖p_a − p_b‖ − r_a − r_b)/k))``.
+        Many colliders (:attr:`neighbour_search`) sum only the pairs within
+        ``r_a + r_b + CONTACT_REACH·k``: the others' force is below the float64
+        rounding of a touching pair's.
         """
         num_envs, dim_p = self.num_envs, self.dim_p
         if len(self._contact_rows) == 0 or len(self._contact_cols) < 2:
             return np.zeros((num_envs, len(self._movable_idx), dim_p))
+        if use_tree(len(self._contact_cols), self.neighbour_search):
+            return self._near_contact_forces()
         p_rows, p_cols = self.pos[:, self._rows], self.pos[:, self._cols]  # [B, R, D], [B, C, D]
         # p_a − p_b one coordinate at a time, D × [B, C, R]: numpy then sums over the
         # partners b (axis 1) in their order, as mpe2 (and the einsum this replaced) did.
@@ -192,6 +210,41 @@ class World:
         magnitude = self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE)
         magnitude *= self._not_self
         contact = np.stack([(magnitude * offset).sum(axis=1) for offset in delta], -1)  # [B, R, D]
+        if self._rows_are_movable:
+            return contact
+        force = np.zeros((num_envs, len(self._movable_idx), dim_p))
+        force[:, self._contact_rows_in_movable] = contact
+        return force
+
+    def _near_contact_forces(self) -> np.ndarray:
+        """:meth:`contact_forces` from the pairs a k-d tree finds within reach (the
+        same forces, summed in another order)."""
+        num_envs, dim_p, k = self.num_envs, self.dim_p, self.contact_margin
+        cols, n_rows = self._contact_cols, len(self._contact_rows)
+        p_cols = self.pos[:, cols]  # [B, C, D]
+        sizes = self.entities.size[cols]
+        pairs = pairs_within(trees(p_cols), 2.0 * sizes.max() + CONTACT_REACH * k).both_ways()
+        row_of_col = np.full(len(cols), -1)  # collider → its row among the movable ones
+        row_of_col[np.searchsorted(cols, self._contact_rows)] = np.arange(n_rows)
+        rows = row_of_col[pairs.first]
+        keep = rows >= 0
+        world, rows = pairs.world[keep], rows[keep]
+        first, second = (
+            world * len(cols) + pairs.first[keep],
+            world * len(cols) + pairs.second[keep],
+        )
+        flat_pos = p_cols.reshape(-1, dim_p)
+        delta = [flat_pos[first, d] - flat_pos[second, d] for d in range(dim_p)]  # D × [P]
+        dist = np.sqrt(squared_norm(delta))
+        radius = sizes[pairs.first[keep]] + sizes[pairs.second[keep]]
+        penetration = np.logaddexp(0.0, -(dist - radius) / k) * k
+        magnitude = self.contact_force * penetration / np.maximum(dist, _MIN_DISTANCE)
+        target = world * n_rows + rows
+        size = num_envs * n_rows
+        contact = np.stack(
+            [np.bincount(target, magnitude * offset, size).astype(np.float64) for offset in delta],
+            -1,
+        ).reshape(num_envs, n_rows, dim_p)
         if self._rows_are_movable:
             return contact
         force = np.zeros((num_envs, len(self._movable_idx), dim_p))

@@ -10,6 +10,7 @@ from torchrl_safe_marl.envs.scenarios.navigation import Navigation
 from torchrl_safe_marl.envs.scenarios.obstacles import Obstacles
 from torchrl_safe_marl.envs.scenarios.push import Push
 from torchrl_safe_marl.envs.scenarios.speaker_listener import SpeakerListener
+from torchrl_safe_marl.envs.scenarios.swarm import Swarm
 from torchrl_safe_marl.envs.scenarios.tag import Tag
 from torchrl_safe_marl.envs.scenarios.uav import UAV
 from torchrl_safe_marl.envs.scenarios.unicycle import Unicycle
@@ -27,6 +28,7 @@ SCENARIOS: dict[str, type[Scenario]] = {
         SpeakerListener,
         Push,
         WorldComm,
+        Swarm,
     )
 }
 

@@ -39,11 +39,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from torchrl_safe_marl.envs.neighbours import (
+    Candidates,
+    nearest_by,
+    pairs_within,
+    tree_candidates,
+    trees,
+    use_tree,
+)
 from torchrl_safe_marl.envs.scenarios.base import Constraints
 from torchrl_safe_marl.envs.world import World, as_slice, squared_norm
 
 _EPS = 1e-9
 ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero jacobian
+AGENT_CANDIDATES = 12  # nearest agents by position a tree search starts from
 
 
 def neighbour_count(name: str, requested: int | None, available: int) -> int:
@@ -139,44 +148,53 @@ def collision_constraints(
     def add_pairs(others: np.ndarray, count: int, allowed: np.ndarray | None) -> None:
         if count == 0:
             return
-        # each pair's relative coasting path, from r⁺ = p⁺_i − p⁺_o to r_q = q_i − q_o: [N, M, B]
-        p_others, q_others = p_next[as_slice(others)], q[as_slice(others)]  # [M, D, B]
-        start = [p_next[:n_agents, None, d] - p_others[None, :, d] for d in range(dim_p)]
-        path = [q_agents[:, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
-        dot = sum(r * v for r, v in zip(start, path))
-        length = squared_norm(path)
-        along = np.clip(-dot / np.maximum(length, _EPS**2), 0.0, 1.0)  # τ of x(τ), the closest
-        # ‖x(τ)‖² = ‖r⁺‖² + τ·(2·r⁺·v + τ·‖v‖²), v = r_q − r⁺
-        dist = np.sqrt(np.maximum(squared_norm(start) + along * (2.0 * dot + along * length), 0.0))
-        if allowed is not None:
-            dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
-        nearest = np.argsort(dist, axis=1)[:, :count]  # [N, count, B]
-        # the nearest partners' entries, gathered by a flat take of (i·M + m)·B + b from [N, M, B]
-        flat = (np.arange(n_agents)[:, None, None] * dist.shape[1] + nearest) * num_envs
-        flat += np.arange(num_envs)
-        near_dist = np.take(dist, flat)  # [N, count, B]
-        clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
+        if allowed is not None and use_tree(n_agents, world.neighbour_search):
+            # the nearest partners from k-d trees, their pair quantities computed alone
+            partner = nearest_path_partners(world, count, allowed)  # [N, count, B]
+            envs = np.arange(num_envs)
+            start = [p_next[:n_agents, None, d] - p_next[partner, d, envs] for d in range(dim_p)]
+            path = [q_agents[:, None, d] - q[partner, d, envs] - r for d, r in enumerate(start)]
+            near_along, near_length, near_dist = _closest_on_paths(start, path)
+            near_start, near_path = start, path
+            clearance = radius[:n_agents, None, None] + radius[partner] + margin
+            nearest = None
+        else:
+            # each pair's relative coasting path, from r⁺ = p⁺_i − p⁺_o to r_q = q_i − q_o: [N, M, B]
+            p_others, q_others = p_next[as_slice(others)], q[as_slice(others)]  # [M, D, B]
+            start = [p_next[:n_agents, None, d] - p_others[None, :, d] for d in range(dim_p)]
+            path = [q_agents[:, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
+            along, length, dist = _closest_on_paths(start, path)
+            if allowed is not None:
+                dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
+            nearest = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [N, count, B]
+            # the nearest partners' entries, gathered by a flat take of (i·M + m)·B + b from [N, M, B]
+            flat = (np.arange(n_agents)[:, None, None] * dist.shape[1] + nearest) * num_envs
+            flat += np.arange(num_envs)
+            near_dist = np.take(dist, flat)  # [N, count, B]
+            near_along, near_length = np.take(along, flat), np.take(length, flat)
+            near_start = [np.take(r, flat) for r in start]
+            near_path = [np.take(v, flat) for v in path]
+            partner = np.take(others, nearest)
+            clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
         value = clearance - near_dist
         # During the step the pair covers the first fraction d of its path, so at s′ the
         # closest point is the one at σ = max(τ, d), and it moves with σ of the stopping
         # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖. A pair at rest has a
         # one-point path, whose distance moves with the stopping point's when the pair
         # approaches (σ = 1: the side of the kink that a move towards the partner is on).
-        sigma = np.where(
-            np.take(length, flat) > 0, np.maximum(np.take(along, flat), world.damping), 1.0
-        )
-        moved = [np.take(r, flat) + sigma * np.take(v, flat) for r, v in zip(start, path)]
+        sigma = np.where(near_length > 0, np.maximum(near_along, world.damping), 1.0)
+        moved = [r + sigma * v for r, v in zip(near_start, near_path)]
         scale = sigma / np.maximum(np.sqrt(squared_norm(moved)), _EPS)
         direction = np.stack([-scale * x for x in moved], axis=2)
         if allowed is None:
-            partners.append(np.full_like(nearest, -1))
+            partners.append(np.full(partner.shape, -1))
         elif allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
-            partners.append(np.take(others, nearest))
+            partners.append(partner)
         else:
-            absent = ~np.take(allowed, nearest + (np.arange(n_agents) * n_agents)[:, None, None])
+            absent = ~allowed[np.arange(n_agents)[:, None, None], partner]
             value = np.where(absent, ABSENT_VALUE, value)
             direction = np.where(absent[:, :, None], 0.0, direction)
-            partners.append(np.where(absent, -1, np.take(others, nearest)))
+            partners.append(np.where(absent, -1, partner))
         values.append(value)
         directions.append(direction)
 
@@ -216,6 +234,62 @@ def collision_constraints(
     return Constraints(value, jacobian, partner)
 
 
+def _closest_on_paths(
+    start: list[np.ndarray], path: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``τ``, ``‖v‖²`` and ``‖x(τ)‖`` of the closest points of relative paths
+    ``x(τ) = r⁺ + τ·v``, ``τ ∈ [0, 1]``, given per coordinate (``r⁺``: ``start``,
+    ``v``: ``path``)."""
+    dot = sum(r * v for r, v in zip(start, path))
+    length = squared_norm(path)
+    along = np.clip(-dot / np.maximum(length, _EPS**2), 0.0, 1.0)
+    # ‖x(τ)‖² = ‖r⁺‖² + τ·(2·r⁺·v + τ·‖v‖²)
+    dist = np.sqrt(np.maximum(squared_norm(start) + along * (2.0 * dot + along * length), 0.0))
+    return along, length, dist
+
+
+def nearest_path_partners(world: World, count: int, allowed: np.ndarray) -> np.ndarray:
+    """The ``count`` allowed other agents nearest to each agent by coasting-path
+    distance, found with k-d trees, ``[N, count, B]`` (nearest first, equal distances
+    in agent order; a slot left without an allowed partner holds one that is not
+    allowed, which :func:`collision_constraints` marks absent).
+
+    Every point of an agent's coasting path lies within ``ℓ = ‖q − p‖`` of its
+    position ``p``, so a pair's path distance is at least ``‖p_i − p_j‖ − ℓ_i − ℓ_j``:
+    the agents nearest by position (:func:`agent_candidates`) hold the partners
+    (:func:`.neighbours.nearest_by`).
+    """
+    n_agents, dim_p = world.n_agents, world.dim_p
+    p_next = next_positions(world)[:, :n_agents]  # [B, N, D]
+    q = stopping_points(world)[:, :n_agents]
+    reach = np.linalg.norm(q - world.agent_pos, axis=-1)  # [B, N] ℓ
+    reach = reach + reach.max(axis=1, keepdims=True)
+
+    def path_distance(env: int, rows: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        start = [p_next[env, rows, None, d] - p_next[env, cand, d] for d in range(dim_p)]
+        path = [q[env, rows, None, d] - q[env, cand, d] - r for d, r in enumerate(start)]
+        dist = _closest_on_paths(start, path)[2]  # [r, C]
+        dist[~allowed[rows[:, None], cand]] = np.inf
+        return dist
+
+    forest, first = agent_candidates(world)
+    partner, _ = nearest_by(forest, world.agent_pos, count, path_distance, reach, first)
+    return partner.transpose(1, 2, 0)
+
+
+def agent_candidates(world: World) -> tuple[list, Candidates]:
+    """Trees over the agents' positions and each agent's nearest agents by position
+    (itself first), memoised for the state: what the constraints, the collisions and
+    the observations of a step share (:mod:`.neighbours`)."""
+    pos = world.agent_pos
+
+    def compute() -> tuple[list, Candidates]:
+        forest = trees(pos)
+        return forest, tree_candidates(forest, pos, min(AGENT_CANDIDATES, world.n_agents))
+
+    return world.memo("agent_candidates", compute)
+
+
 def pair_collisions(world: World, rows: slice | np.ndarray, cols: slice | np.ndarray) -> np.ndarray:
     """Whether entity ``rows[i]`` overlaps ``cols[j]`` (mpe2 ``is_collision``), ``[B, R, C]``."""
     size = world.entities.size
@@ -226,5 +300,28 @@ def pair_collisions(world: World, rows: slice | np.ndarray, cols: slice | np.nda
 
 
 def overlap_counts(world: World, others: slice | np.ndarray) -> np.ndarray:
-    """Number of the entities ``others`` that each agent overlaps, ``[B, N]``."""
-    return pair_collisions(world, slice(0, world.n_agents), others).sum(axis=-1)
+    """Number of the entities ``others`` that each agent overlaps, ``[B, N]``.
+
+    Among many agents (``others`` the agents, :attr:`.World.neighbour_search`) the
+    pairs come from k-d trees; each is kept by the same test as :func:`pair_collisions`.
+    """
+    n_agents = world.n_agents
+    agents_only = isinstance(others, slice) and range(world.n_entities)[others] == range(n_agents)
+    if not (agents_only and use_tree(n_agents, world.neighbour_search)):
+        return pair_collisions(world, slice(0, n_agents), others).sum(axis=-1)
+    pos, size = world.agent_pos, world.entities.size[:n_agents]
+    forest, _ = agent_candidates(world)
+    pairs = pairs_within(forest, 2.0 * size.max())
+    delta = [
+        pos[pairs.world, pairs.first, d] - pos[pairs.world, pairs.second, d]
+        for d in range(world.dim_p)
+    ]
+    overlap = np.sqrt(squared_norm(delta)) < size[pairs.first] + size[pairs.second]
+    counts = np.bincount(
+        np.concatenate(
+            [pairs.world * n_agents + pairs.first, pairs.world * n_agents + pairs.second]
+        ),
+        np.tile(overlap, 2),
+        world.num_envs * n_agents,
+    )
+    return counts.reshape(world.num_envs, n_agents).astype(np.int64)

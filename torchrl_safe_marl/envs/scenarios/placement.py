@@ -36,8 +36,9 @@ def place_apart(
         rng: the random generator (the only source of randomness).
         num_envs: number of worlds ``b`` to draw for.
         count: entities to place in each world.
-        low: lower corner of the box, a scalar or ``[D]``.
-        high: upper corner of the box, a scalar or ``[D]``.
+        low: lower corner of the box, a scalar, ``[D]``, or each entity's own
+            ``[b, count, D]``.
+        high: upper corner of the box, a scalar, ``[D]`` or ``[b, count, D]``.
         dim_p: position dimension ``D``.
         min_distance: least distance between centres.
         avoid: positions ``[b, F, D]`` already taken.
@@ -45,15 +46,19 @@ def place_apart(
     Returns:
         Positions ``[b, count, D]``.
     """
-    low = np.broadcast_to(np.asarray(low, dtype=np.float64), (dim_p,))
-    high = np.broadcast_to(np.asarray(high, dtype=np.float64), (dim_p,))
+    per_entity = np.ndim(low) == 3 or np.ndim(high) == 3
+    shape = (num_envs, count, dim_p) if per_entity else (dim_p,)
+    low = np.broadcast_to(np.asarray(low, dtype=np.float64), shape)
+    high = np.broadcast_to(np.asarray(high, dtype=np.float64), shape)
     placed = np.zeros((num_envs, 0, dim_p)) if avoid is None else np.asarray(avoid)
-    for _ in range(count):
-        pos = rng.uniform(low, high, (num_envs, dim_p))  # [b, D]
+    for entity in range(count):
+        box_low, box_high = (low[:, entity], high[:, entity]) if per_entity else (low, high)
+        pos = rng.uniform(box_low, box_high, (num_envs, dim_p))  # [b, D]
         for _ in range(max_tries):
             too_close = (np.linalg.norm(placed - pos[:, None], axis=-1) < min_distance).any(-1)
             if not too_close.any():
                 break
-            pos[too_close] = rng.uniform(low, high, (int(too_close.sum()), dim_p))
+            redrawn = (box_low[too_close], box_high[too_close]) if per_entity else (low, high)
+            pos[too_close] = rng.uniform(*redrawn, (int(too_close.sum()), dim_p))
         placed = np.concatenate([placed, pos[:, None]], axis=1)
     return placed[:, placed.shape[1] - count :]

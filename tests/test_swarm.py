@@ -1,0 +1,99 @@
+"""The swarm scenario: constant density, goals within reach, per-agent metrics, bad values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_safe_marl.envs import ParticleEnv
+from torchrl_safe_marl.envs.scenarios import make_scenario
+from torchrl_safe_marl.envs.scenarios.swarm import arena_side
+
+
+def _reset(n_agents: int, num_envs: int = 16, seed: int = 0, **options):
+    scenario = make_scenario("swarm", n_agents=n_agents, **options)
+    world = scenario.make_world(num_envs)
+    scenario.reset_world(world, np.arange(num_envs), np.random.default_rng(seed))
+    return scenario, world
+
+
+@pytest.mark.parametrize(("n_agents", "density"), [(8, 0.5), (64, 2.0), (1024, 0.5), (256, 8.0)])
+def test_the_arena_side_holds_n_agents_at_the_density(n_agents: int, density: float) -> None:
+    side = arena_side(n_agents, density)
+    assert side**2 * density == pytest.approx(n_agents)
+    scenario, world = _reset(n_agents, num_envs=2, density=density)
+    positions = np.concatenate([world.agent_pos, scenario.goals(world)], axis=1)
+    assert np.abs(positions).max() <= side / 2
+    assert np.abs(positions).max() > 0.45 * side  # the whole arena is used
+
+
+def test_the_default_arena_is_gcbf_plus_four_by_four_square_of_eight_agents() -> None:
+    scenario = make_scenario("swarm")
+    assert scenario.n_agents == 8 and scenario.side == pytest.approx(4.0)
+
+
+def test_goals_lie_within_max_travel_of_their_starts_on_each_axis() -> None:
+    scenario, world = _reset(256, num_envs=4, density=0.5, max_travel=2.0)
+    travel = np.abs(scenario.goals(world) - world.agent_pos)
+    assert travel.max() <= 2.0 and travel.max() > 1.5
+
+
+def test_starts_and_goals_are_at_least_min_separation_apart() -> None:
+    scenario, world = _reset(256, num_envs=4, density=8.0)
+    for points in (world.agent_pos, scenario.goals(world)):
+        distance = np.linalg.norm(points[:, :, None] - points[:, None], axis=-1)
+        distance[:, np.arange(256), np.arange(256)] = np.inf
+        assert distance.min() >= 0.2
+
+
+def test_the_observation_size_does_not_depend_on_n() -> None:
+    sizes = {
+        _reset(n, num_envs=1)[0].observation(_reset(n, num_envs=1)[1]).shape[-1] for n in (8, 300)
+    }
+    assert len(sizes) == 1
+
+
+def test_the_env_publishes_each_agents_goal_and_passes_the_spec_check() -> None:
+    env = ParticleEnv("swarm", num_envs=3, n_agents=8, seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    goal = td["agents", "goal"]
+    assert goal.shape == (3, 8, 2)
+    np.testing.assert_allclose(goal.numpy(), td["entity_position"][:, :8].numpy())
+
+
+def test_reached_is_set_for_exactly_the_agents_within_goal_radius() -> None:
+    scenario, world = _reset(8, num_envs=1)
+    goals = scenario.goals(world)
+    world.pos[0, :8] = goals[0] + np.array([[0.0, 0.05]] * 4 + [[0.2, 0.0]] * 4)
+    world.state_changed()
+    info = scenario.info(world)
+    np.testing.assert_array_equal(info["reached"][0], [1, 1, 1, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(info["success"], info["reached"])
+
+
+def test_reward_pays_progress_and_reaching_and_charges_collisions() -> None:
+    scenario, world = _reset(8, num_envs=1)
+    scenario.after_step(world)  # the distances of this state become the previous ones
+    goals = scenario.goals(world).copy()
+    before = scenario.target_distance(world).copy()
+    world.pos[0, 0] = goals[0, 0]  # agent 0 jumps onto its goal
+    world.pos[0, 2] = world.pos[0, 1] + [0.05, 0.0]  # agents 1 and 2 overlap
+    world.state_changed()
+    scenario.after_step(world)
+    reward = scenario.reward(world)[0]
+    progress = before[0] - scenario.target_distance(world)[0]
+    assert reward[0] == pytest.approx(10.0 * progress[0] + 0.1)
+    assert reward[1] == pytest.approx(10.0 * progress[1] - 1.0)
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [("density", 0.0), ("density", -1.0), ("density", float("nan")), ("max_travel", 0.0),
+     ("max_travel", "far")],
+)  # fmt: skip
+def test_a_bad_density_or_max_travel_fails_in_one_line_naming_it(option: str, value) -> None:
+    with pytest.raises(ValueError, match=f"^{option} must be a positive number, got") as error:
+        make_scenario("swarm", **{option: value})
+    assert "\n" not in str(error.value)
