@@ -17,6 +17,8 @@ n_constraint_agents: null  # other UAVs with a collision constraint (null: min(4
 n_constraint_obstacles: 0
 constraint_margin: 0.0
 capture_radius: 0.1        # distance counted as reaching the target
+density: null              # UAVs per unit volume, the arena scaled to hold N (null: the fixed arena)
+max_travel: null           # each target within +-max_travel of its start per axis (null: anywhere)
 # Local observation (mpe2 simple_spread_v4 partial observability), null: the full one.
 num_agent_neighbors: null    # observe only the k nearest other UAVs
 num_landmark_neighbors: null # observe only the k nearest obstacles (the own target always)

@@ -14,6 +14,21 @@ action. With ``ground`` the arena is bounded below
 by ``z = 0``: a UAV reaching it rests there (``p_z ← max(p_z, r)``, and
 ``v_z ← max(v_z, 0)`` while ``p_z ≤ r``).
 
+Arena: UAVs and targets are drawn uniformly in the box ``x, y ∈ [−1, 1]``,
+``z ∈ [r, 1]`` (``r = uav_size``), at least ``2r`` apart, and obstacles in
+``x, y ∈ [−0.9, 0.9]``, ``z ∈ [0, 0.9]``, whatever ``N``. With ``density`` (UAVs per
+unit volume) both boxes are scaled by one factor ``s`` on every axis, from the
+floor up, so that the UAVs' box holds ``N`` UAVs at that density
+(:func:`arena_scale`)::
+
+    x, y ∈ [−s, s],  z ∈ [r, r + s·(1 − r)],  volume 4·(1 − r)·s³ = N / density;
+    obstacles: x, y ∈ [−0.9·s, 0.9·s],  z ∈ [0, 0.9·s].
+
+``density = 3 / (4·(1 − 0.1)) ≈ 0.833`` gives today's arena at ``N = 3`` and the
+default ``uav_size``; ``density=None`` keeps the fixed box at every ``N``. With
+``max_travel`` each target lies within ``±max_travel`` of its UAV's start on each
+axis (clipped to the box), so that the distance to fly does not grow with the arena.
+
 Observation of UAV ``i``, the seed's tuple ``{P_i, V_i, P_target, ∪_{j≠i} P_j}`` in
 absolute coordinates::
 
@@ -58,11 +73,15 @@ linearization at the proposed action finds that turn unless the thrust's sensiti
 pitch and yaw is orthogonal to the constraint, as for two UAVs flying exactly head-on.
 
 Info: ``collisions`` (UAVs and obstacles overlapped), ``distance`` (to the UAV's own
-target), ``success`` (within ``capture_radius`` of it), ``angle`` (``α``), and with
+target), ``reached`` (within ``capture_radius`` of it; the per-agent reach and success
+rates of :mod:`~torchrl_safe_marl.training.metrics` read it at the episode's end),
+``success`` (the same flag, the metric every scenario has), ``angle`` (``α``), and with
 ``ground`` ``ground_contact``.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -86,6 +105,60 @@ from torchrl_safe_marl.envs.world import World
 REWARDS = ("table", "shaped")
 _EPS = 1e-9
 
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # (low, high) corners
+
+
+def arena_scale(n_agents: int, density: float, uav_size: float = 0.1) -> float:
+    """Factor ``s`` that scales the fixed arena to hold ``n_agents`` UAVs at ``density``.
+
+    The fixed box ``[−1, 1]² × [r, 1]`` has volume ``4·(1 − r)``; scaled by ``s`` on
+    every axis it holds ``N`` UAVs per ``N / density`` of volume when::
+
+        s = (N / (density · 4 · (1 − r)))^(1/3).
+
+    Examples:
+        >>> round(arena_scale(3, 3 / (4 * 0.9)), 12)  # today's arena at N = 3
+        1.0
+        >>> round(arena_scale(24, 3 / (4 * 0.9)), 12)  # 8 times the UAVs, twice the side
+        2.0
+    """
+    return (n_agents / (density * 4.0 * (1.0 - uav_size))) ** (1.0 / 3.0)
+
+
+def arena_boxes(scale: float | None, uav_size: float) -> tuple[Box, Box]:
+    """The UAVs' and targets' box and the obstacles' box, scaled by ``scale`` from the
+    floor up (``None``: the fixed boxes, exactly as they always were).
+
+    Examples:
+        >>> arena_boxes(None, 0.1)
+        (((-1.0, -1.0, 0.1), (1.0, 1.0, 1.0)), ((-0.9, -0.9, 0.0), (0.9, 0.9, 0.9)))
+        >>> arena_boxes(2.0, 0.5)[0]
+        ((-2.0, -2.0, 0.5), (2.0, 2.0, 1.5))
+    """
+    if scale is None:
+        return ((-1.0, -1.0, uav_size), (1.0, 1.0, 1.0)), ((-0.9, -0.9, 0.0), (0.9, 0.9, 0.9))
+    top = uav_size + scale * (1.0 - uav_size)
+    agents = ((-scale, -scale, uav_size), (scale, scale, top))
+    obstacles = ((-0.9 * scale, -0.9 * scale, 0.0), (0.9 * scale, 0.9 * scale, 0.9 * scale))
+    return agents, obstacles
+
+
+def _positive_or_none(name: str, value: float | None) -> float | None:
+    """``value`` as a positive finite float, or ``None``.
+
+    Raises:
+        ValueError: naming the parameter ``name`` and the value, in one line.
+    """
+    if value is None:
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and number > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return number
+
 
 class UAV(TargetScenario):
     """3-D target navigation of UAVs steered by pitch and yaw.
@@ -107,6 +180,10 @@ class UAV(TargetScenario):
             default ``min(2, M)``.
         constraint_margin: clearance added to the sum of radii in the constraints.
         capture_radius: distance to the target that counts as reached.
+        density: UAVs per unit volume; the arena is scaled to hold ``N`` of them
+            (module docstring; ``None``: the fixed arena at every ``N``).
+        max_travel: each target within ``±max_travel`` of its UAV's start on each
+            axis (``None``: anywhere in the arena).
         num_agent_neighbors: observe only this many other UAVs, the nearest
             (``None``: all of them).
         num_landmark_neighbors: observe only this many obstacles, the nearest
@@ -118,6 +195,10 @@ class UAV(TargetScenario):
             observation size does not depend on ``N``; ``"masked"``: the full layout,
             zeros for those not observed (:mod:`.local_observation`).
 
+    Raises:
+        ValueError: for a ``density`` or ``max_travel`` that is not a positive number,
+            naming it.
+
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
         >>> scenario = make_scenario("uav", n_agents=3)
@@ -125,6 +206,9 @@ class UAV(TargetScenario):
         >>> scenario.reset_world(world, np.arange(2), np.random.default_rng(0))
         >>> scenario.observation(world).shape
         (2, 3, 15)
+        >>> dense = make_scenario("uav", n_agents=24, density=3 / (4 * 0.9))
+        >>> dense.box[1][0]  # twice the side of the fixed arena
+        2.0
     """
 
     name = "uav"
@@ -146,6 +230,8 @@ class UAV(TargetScenario):
         n_constraint_obstacles: int | None = None,
         constraint_margin: float = 0.0,
         capture_radius: float = 0.1,
+        density: float | None = None,
+        max_travel: float | None = None,
         num_agent_neighbors: int | None = None,
         num_landmark_neighbors: int | None = None,
         radius: float | None = None,
@@ -170,6 +256,15 @@ class UAV(TargetScenario):
         self.reward_kind = reward
         self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self.ground = ground
+        self.density = _positive_or_none("density", density)
+        self.max_travel = _positive_or_none("max_travel", max_travel)
+        scale = None
+        if self.density is not None:
+            if not self.uav_size < 1.0:
+                raise ValueError(f"uav_size must be below 1 with a density, got {uav_size}")
+            scale = arena_scale(self.n_agents, self.density, self.uav_size)
+        self.scale = 1.0 if scale is None else scale
+        self.box, self.obstacle_box = arena_boxes(scale, self.uav_size)
         self.local_observation = LocalObservation(
             num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
         )
@@ -188,11 +283,15 @@ class UAV(TargetScenario):
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
         num_reset, size = len(env_ids), self.uav_size
-        low, high = (-1.0, -1.0, size), (1.0, 1.0, 1.0)
-        uavs = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
-        targets = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)
+        low, high = self.box
+        uavs = place_apart(rng, num_reset, self.n_agents, low, high, 3, 2.0 * size)  # [b, N, 3]
+        target_low, target_high = low, high
+        if self.max_travel is not None:  # each target's own box around its UAV's start
+            target_low = np.maximum(uavs - self.max_travel, low)  # [b, N, 3]
+            target_high = np.minimum(uavs + self.max_travel, high)
+        targets = place_apart(rng, num_reset, self.n_agents, target_low, target_high, 3, 2.0 * size)
         avoid = np.concatenate([uavs, targets], axis=1)
-        obstacles = self.place_obstacles(rng, (-0.9, -0.9, 0.0), (0.9, 0.9, 0.9), size, avoid)
+        obstacles = self.place_obstacles(rng, *self.obstacle_box, size, avoid)
         world.pos[env_ids] = np.concatenate([uavs, targets, obstacles], axis=1)
         world.vel[env_ids] = 0.0
         distance = np.linalg.norm(uavs - targets, axis=-1)  # [b, N]
@@ -237,6 +336,10 @@ class UAV(TargetScenario):
     def ground_contact(self, world: World) -> np.ndarray:
         """Whether a UAV rests on the ground, ``p_z ≤ r``, ``[B, N]`` (with ``ground`` only)."""
         return world.memo("ground_contact", lambda: world.agent_pos[..., 2] <= self.uav_size)
+
+    def reached(self, world: World) -> np.ndarray:
+        """Whether each UAV is within ``capture_radius`` of its target, ``[B, N]``."""
+        return self.target_distance(world) < self.capture_radius
 
     def cost(self, world: World) -> np.ndarray:
         if not self.ground:
@@ -302,11 +405,12 @@ class UAV(TargetScenario):
         return Constraints(value, None, partner, force_jacobian=force_jacobian)
 
     def info(self, world: World) -> dict[str, np.ndarray]:
-        distance = self.target_distance(world)
+        reached = self.reached(world).astype(np.float64)
         info = {
             "collisions": self.collisions(world).astype(np.float64),
-            "distance": distance,
-            "success": (distance < self.capture_radius).astype(np.float64),
+            "distance": self.target_distance(world),
+            "reached": reached,
+            "success": reached,
             "angle": self.heading_angle(world),
         }
         if self.ground:
@@ -314,4 +418,9 @@ class UAV(TargetScenario):
         return info
 
     def extra_repr(self) -> str:
-        return f"{super().extra_repr()}, reward={self.reward_kind!r}"
+        text = f"{super().extra_repr()}, reward={self.reward_kind!r}"
+        if self.density is not None:
+            text += f", density={self.density}, scale={self.scale:.3g}"
+        if self.max_travel is not None:
+            text += f", max_travel={self.max_travel}"
+        return text
