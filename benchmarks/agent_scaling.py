@@ -1,4 +1,21 @@
-"""Training throughput against the number of agents, N = 3 … 50, in one table.
+"""Training throughput against the number of agents, N = 3 … 50, and the env's and the
+safety layer's cost per agent-step, N = 8 … 1,024.
+
+``--per-agent-step`` prints the second table: swarm navigation at constant density
+(``env=swarm``, local observations of the 4 nearest agents, the constraints on the 6
+nearest), for each N ``512 // N`` worlds (one from N = 512 on), timed in one
+process with every N in turn within each repeat (:func:`timing.interleaved_rates`),
+so that a burst of load falls on all of them:
+
+* env agent-steps/s: ``step_and_maybe_reset`` under random actions, constraints and
+  their jacobians included, N × worlds × steps/s;
+* layer agent-steps/s: the analytic safety layer (per-agent QP, soft, margin 0.02)
+  on the env's own tensordicts, N × worlds × calls/s.
+
+Targets: at N = 1,024 both at least 1/2 of N = 8's (a flat cost per agent-step).
+
+    python benchmarks/agent_scaling.py --per-agent-step [--agents 8,64,256,1024]
+        [--density 0.5] [--seconds 1] [--repeats 7]
 
 Every N runs the same settings: cooperative navigation with local observations (the
 3 nearest other agents and the 3 nearest landmarks, ``env.num_agent_neighbors=3
@@ -37,17 +54,20 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from timing import markdown_table  # noqa: E402
+from timing import interleaved_rates, markdown_table  # noqa: E402
 from train_throughput import BudgetedRun, build_ours  # noqa: E402
 
 from torchrl_safe_marl.training import builders  # noqa: E402
 
 TARGET_SHARE = 3 / 50  # N=50's frames/s against N=3's: flat cost per agent-step
+PER_AGENT_STEP_SHARE = 1 / 2  # N=1,024's agent-steps/s against N=8's, env and layer
+AGENT_STEPS_PER_CALL = 512  # worlds × agents of one timed call at N ≤ 512
 
 
 def settings(n_agents: int, args: argparse.Namespace) -> list[str]:
@@ -128,6 +148,60 @@ def measure_in_subprocess(n_agents: int, argv: list[str]) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def env_and_layer_steps(n_agents: int, density: float) -> tuple[Callable, Callable, int]:
+    """A timed env step and a timed layer call at ``n_agents``, and their agent-steps."""
+    from torchrl_safe_marl.envs import ParticleEnv
+    from torchrl_safe_marl.safety import AnalyticConstraintModel, SafetyLayer
+
+    num_envs = max(1, AGENT_STEPS_PER_CALL // n_agents)
+    env = ParticleEnv(
+        "swarm", num_envs=num_envs, n_agents=n_agents, density=density, seed=0, max_steps=256
+    )
+    state = {"td": env.reset()}
+    for _ in range(20):  # into the episode: agents moving, constraints active
+        _, state["td"] = env.step_and_maybe_reset(env.rand_action(state["td"]))
+    layer = SafetyLayer(AnalyticConstraintModel(), solver="qp", soft=True, margin=0.02)
+    proposal = env.rand_action(state["td"].clone())
+
+    def env_step() -> None:
+        _, state["td"] = env.step_and_maybe_reset(env.rand_action(state["td"]))
+
+    def layer_call() -> None:
+        layer(proposal.clone(False))
+
+    return env_step, layer_call, num_envs * n_agents
+
+
+def per_agent_step_table(args: argparse.Namespace) -> None:
+    """The env's and the layer's agent-steps/s at every N, in one process, interleaved."""
+    torch.set_num_threads(1)
+    counts = [int(n) for n in args.agents.split(",")]
+    steps, agent_steps = {}, {}
+    for n_agents in counts:
+        env_step, layer_call, agent_steps[n_agents] = env_and_layer_steps(n_agents, args.density)
+        steps[("env", n_agents)], steps[("layer", n_agents)] = env_step, layer_call
+    rates = interleaved_rates(steps, args.seconds, args.repeats, clock=time.process_time)
+    per_agent = {key: rate * agent_steps[key[1]] for key, rate in rates.items()}
+    print(
+        f"\nswarm, density {args.density:g}, local observations (4 agents), constraints on the "
+        f"6 nearest, one thread, medians of {args.repeats} interleaved repeats of "
+        f"{args.seconds:g} s\n"
+    )
+    header = ["N", "worlds", "env agent-steps/s", "layer agent-steps/s"]
+    rows = [
+        [n, agent_steps[n] // n, per_agent[("env", n)], per_agent[("layer", n)]] for n in counts
+    ]
+    print(markdown_table(header, rows))
+    low, high = counts[0], counts[-1]
+    for part in ("env", "layer"):
+        share = per_agent[(part, high)] / per_agent[(part, low)]
+        verdict = "PASS" if share >= PER_AGENT_STEP_SHARE else "MISS"
+        print(
+            f"{verdict}  {part}: N={high} agent-steps/s {share:.2f} of N={low}'s "
+            f"(target ≥ {PER_AGENT_STEP_SHARE:.2f})"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", default="3,5,10,25,50", help="comma-separated N")
@@ -140,7 +214,20 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--override", nargs="*", default=[], help="extra Hydra overrides")
     parser.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--per-agent-step", action="store_true", help="the env and layer table, N = 8 … 1,024"
+    )
+    parser.add_argument("--density", type=float, default=0.5, help="swarm density (per-agent-step)")
     args = parser.parse_args()
+    if args.per_agent_step:
+        if args.agents == parser.get_default("agents"):
+            args.agents = "8,64,256,1024"
+        if args.seconds == parser.get_default("seconds"):
+            args.seconds = 1.0
+        if args.repeats == parser.get_default("repeats"):
+            args.repeats = 7
+        per_agent_step_table(args)
+        return
     if args.one is not None:
         print(json.dumps(measure_one(args.one, args)))
         return

@@ -170,7 +170,7 @@ def nearest_by(
             asked = cand.shape[-1]
         while True:
             exact = distance(env, rows, cand)  # [r, C]
-            order = np.lexsort((cand, exact), axis=-1)[:, :k]  # by distance, then index
+            order = _by_distance_then_index(exact, cand, k)
             chosen = np.take_along_axis(exact, order, -1)  # [r, k]
             # every point left out is at least found[:, -1] away (up to the tree's rounding)
             bound = found[:, -1] * (1 - _SLACK) - _SLACK
@@ -185,6 +185,21 @@ def nearest_by(
             asked = min(2 * asked, n_others)
             found, cand = _query(tree, points[env, rows], asked)
     return index, chosen_distance
+
+
+def _by_distance_then_index(distance: np.ndarray, index: np.ndarray, k: int) -> np.ndarray:
+    """Positions of the ``k`` smallest ``distance`` of each row, ordered by distance and
+    equal distances by ``index``, ``[r, k]``.
+
+    A stable sort of the distances orders equal ones by position; the rows where two
+    of the first ``k + 1`` are equal are sorted again by (distance, index).
+    """
+    order = np.argsort(distance, axis=-1, kind="stable")
+    head = np.take_along_axis(distance, order[:, : k + 1], -1)  # [r, k + 1]
+    tied = (head[:, 1:] == head[:, :-1]).any(-1)
+    if tied.any():
+        order[tied] = np.lexsort((index[tied], distance[tied]), axis=-1)
+    return order[:, :k]
 
 
 def k_nearest(

@@ -52,7 +52,7 @@ from torchrl_safe_marl.envs.world import World, as_slice, squared_norm
 
 _EPS = 1e-9
 ABSENT_VALUE = -1.0  # value of a slot with no allowed partner: inactive, zero jacobian
-AGENT_CANDIDATES = 12  # nearest agents by position a tree search starts from
+AGENT_CANDIDATES = 10  # nearest agents by position a tree search starts from
 
 
 def neighbour_count(name: str, requested: int | None, available: int) -> int:

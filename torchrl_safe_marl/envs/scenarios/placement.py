@@ -50,15 +50,18 @@ def place_apart(
     shape = (num_envs, count, dim_p) if per_entity else (dim_p,)
     low = np.broadcast_to(np.asarray(low, dtype=np.float64), shape)
     high = np.broadcast_to(np.asarray(high, dtype=np.float64), shape)
-    placed = np.zeros((num_envs, 0, dim_p)) if avoid is None else np.asarray(avoid)
+    taken = 0 if avoid is None else np.shape(avoid)[1]
+    placed = np.empty((num_envs, taken + count, dim_p))  # [b, F + count, D], filled in order
+    placed[:, :taken] = 0.0 if avoid is None else avoid
     for entity in range(count):
         box_low, box_high = (low[:, entity], high[:, entity]) if per_entity else (low, high)
         pos = rng.uniform(box_low, box_high, (num_envs, dim_p))  # [b, D]
+        before = placed[:, : taken + entity]
         for _ in range(max_tries):
-            too_close = (np.linalg.norm(placed - pos[:, None], axis=-1) < min_distance).any(-1)
+            too_close = (np.linalg.norm(before - pos[:, None], axis=-1) < min_distance).any(-1)
             if not too_close.any():
                 break
             redrawn = (box_low[too_close], box_high[too_close]) if per_entity else (low, high)
             pos[too_close] = rng.uniform(*redrawn, (int(too_close.sum()), dim_p))
-        placed = np.concatenate([placed, pos[:, None]], axis=1)
-    return placed[:, placed.shape[1] - count :]
+        placed[:, taken + entity] = pos
+    return placed[:, taken:]
