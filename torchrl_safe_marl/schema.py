@@ -210,6 +210,7 @@ class SafetyLayerConfig(SafetyConfig):
     thresholds: Any = MISSING  # one C_k for all constraints, or one a constraint
     margin: float = MISSING
     iterations: int = MISSING
+    reciprocal: bool = MISSING
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
 
 
@@ -234,6 +235,14 @@ class AlgoConfig:
 
 
 @dataclass
+class ResidualGainsConfig:
+    """``algo.residual_gains`` of ``conf/algo/maddpg.yaml``: the nominal controller's PD gains."""
+
+    position: float = positive()
+    velocity: float = at_least(0)
+
+
+@dataclass
 class OffPolicyAlgoConfig(AlgoConfig):
     """``conf/algo/maddpg.yaml`` and ``iddpg.yaml``."""
 
@@ -242,6 +251,9 @@ class OffPolicyAlgoConfig(AlgoConfig):
     policy_reg_coef: float = MISSING
     critic_action: str = known("torchrl_safe_marl.algorithms.maddpg:CRITIC_ACTIONS")
     correction_penalty: float = at_least(0)
+    residual: bool = MISSING
+    residual_scale: float = positive()
+    residual_gains: ResidualGainsConfig = field(default_factory=ResidualGainsConfig)
 
 
 @dataclass

@@ -17,3 +17,13 @@ num_cells: [128, 128]      # actor hidden layers (seed 003's table 1; the MADDPG
 critic_action: proposed    # the action the critic learns Q of: proposed (ã, the policy's) |
                            # executed (a* of the layer, as the seeds; the policy then leans on the layer)
 correction_penalty: 0.3    # β: the stored reward is r − β‖a* − ã‖ (evaluation keeps the env's reward)
+# Residual actors (modules/residual.py): act on top of the PD go-to-goal controller of the
+# state, a = clip(nominal(position, velocity, goal) + residual_scale·μ(o), -1, 1); needs a
+# scenario whose agents have goals and act by a force (swarm). μ starts at zero: the
+# untrained policy is the nominal controller; policy_reg_coef pulls μ back toward it
+# (short runs keep the nominal's precision at the goal only with a much larger one).
+residual: false
+residual_scale: 1.0        # the correction's reach on each action component (the box's width: full authority)
+residual_gains:            # the nominal controller's gains (envs/scripted.py, go_to_goal_action)
+  position: 4.0            # k_p: force per unit of distance to the goal
+  velocity: 1.5            # k_d: damping force per unit of velocity

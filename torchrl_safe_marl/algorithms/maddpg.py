@@ -6,6 +6,11 @@ critics of ``cfg.critic`` (centralized: MADDPG; independent: DDPG per agent;
 k-nearest-neighbour), :class:`~torchrl_safe_marl.objectives.MADDPGLoss` with a TD(0)
 target, soft target updates and one Adam optimiser each for actors and critics.
 ``algo=iddpg`` is this class with the independent critic pinned by its config.
+
+With ``algo.residual=true`` the actors are residual
+(:func:`~torchrl_safe_marl.modules.residual.make_residual_actor`): the PD go-to-goal
+controller of the state plus a learned correction, for scenarios whose agents have goals
+(``swarm``); the stored transitions then also hold the state it reads.
 """
 
 from __future__ import annotations
@@ -14,20 +19,23 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.data import ReplayBuffer
+from tensordict.utils import unravel_key
+from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.envs.scripted import GoToGoalController, scripted_controller
 from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic, make_exploration
+from torchrl_safe_marl.modules.residual import RESIDUAL_STATE_KEYS, make_residual_actor
 from torchrl_safe_marl.objectives import (
     FusedSoftUpdate,
     MADDPGLoss,
     MultiGroupMADDPGLoss,
     TargetUpdates,
 )
-from torchrl_safe_marl.training.builders import Agents
-from torchrl_safe_marl.training.config import config_section
+from torchrl_safe_marl.training.builders import Agents, groups_of
+from torchrl_safe_marl.training.config import ConfigError, config_section
 
 # ``algo.critic_action``: which action a stored transition holds when a safety layer acts
 CRITIC_ACTIONS = ("executed", "proposed")
@@ -50,23 +58,16 @@ class MADDPG(Algorithm):
     ) -> None:
         super().__init__(cfg, env, safety)
         exploration = cfg.exploration
+        # absent from the configs of checkpoints older than the residual actors
+        self.residual = bool(cfg.algo.get("residual", False))
+        if self.residual:
+            check_residual_env(cfg, env)
         self.actors: dict[str, TensorDictModuleBase] = {}
         self.explorations: dict[str, TensorDictModuleBase] = {}
         for group, agents in self.groups.items():
             action_spec = env.full_action_spec[group, "action"]
             with config_section("algo"):
-                self.actors[group] = make_actor(
-                    agents.observation_dim,
-                    agents.action_dim,
-                    agents.n_agents,
-                    group=group,
-                    share_params=cfg.algo.share_params,
-                    num_cells=list(cfg.algo.num_cells),
-                    layer_norm=exploration_class(exploration.kind).needs_layer_norm,
-                    action_spec=action_spec,
-                    write_preactivation=cfg.algo.policy_reg_coef > 0,
-                    device=cfg.device,
-                )
+                self.actors[group] = self.build_actor(cfg, agents, action_spec)
             with config_section("exploration"):
                 self.explorations[group] = make_exploration(
                     exploration.kind,
@@ -92,6 +93,31 @@ class MADDPG(Algorithm):
         # configured before these keys moved to algo/ are only evaluated
         self.critic_action = cfg.algo.get("critic_action", "executed")
         self.correction_penalty = cfg.algo.get("correction_penalty", 0.0)
+
+    def build_actor(
+        self, cfg: DictConfig, agents: Agents, action_spec: TensorSpec
+    ) -> TensorDictModuleBase:
+        """The deterministic actors of one group: μ_θ(o), or with ``cfg.algo.residual``
+        the go-to-goal controller plus ``algo.residual_scale`` · μ_θ(o)."""
+        network = {
+            "group": agents.group,
+            "share_params": cfg.algo.share_params,
+            "num_cells": list(cfg.algo.num_cells),
+            "layer_norm": exploration_class(cfg.exploration.kind).needs_layer_norm,
+            "action_spec": action_spec,
+            "write_preactivation": cfg.algo.policy_reg_coef > 0,
+            "device": cfg.device,
+        }
+        sizes = (agents.observation_dim, agents.action_dim, agents.n_agents)
+        if not self.residual:
+            return make_actor(*sizes, **network)
+        return make_residual_actor(
+            *sizes,
+            position_gain=cfg.algo.residual_gains.position,
+            velocity_gain=cfg.algo.residual_gains.velocity,
+            residual_scale=cfg.algo.residual_scale,
+            **network,
+        )
 
     @property
     def exploration(self) -> TensorDictModuleBase:
@@ -164,9 +190,12 @@ class MADDPG(Algorithm):
             )
 
     @classmethod
-    def replay_keys(cls, groups: dict[str, Agents]) -> list:
+    def replay_keys(cls, groups: dict[str, Agents], *, residual: bool = False) -> list:
         """Observation, action (and positions for the KNN critic), reward and done flags
-        of every group.
+        of every group; with ``residual`` (``algo.residual``), also the state the residual
+        actors' nominal controller reads, at ``s`` and ``s′``: position, velocity and goal
+        (the loss recomputes μ(o) + nominal on the replayed states and the target next
+        actions on the next ones).
 
         Constraint jacobians, metrics and exploration state make up most of a
         collected frame and are not read by the update, so they are not stored.
@@ -179,7 +208,8 @@ class MADDPG(Algorithm):
             step += own
             nxt += [("next", key) for key in own if key[1] != "action"]
             nxt += [("next", group, key) for key in ("reward", "done", "terminated")]
-        return step + nxt + [("next", "done"), ("next", "terminated")]
+        keys = step + nxt + [("next", "done"), ("next", "terminated")]
+        return with_residual_state(keys, groups) if residual else keys
 
     def process_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The stored transitions, flattened, with the action the critic learns Q of.
@@ -197,7 +227,10 @@ class MADDPG(Algorithm):
         reward stays the env's): a proposal the layer has to move costs, so the
         policy learns to propose safe actions itself.
         """
-        transitions = batch.select(*self.replay_keys(self.groups))
+        keys = self.replay_keys(self.groups)  # a subclass's own keys (maddpg_lagrangian's cost)
+        if self.residual:
+            keys = with_residual_state(keys, self.groups)
+        transitions = batch.select(*keys)
         for group in self.groups:
             proposal = batch.get(("next", group, "safety", "action_raw"), None)
             if self.critic_action == "proposed" and proposal is not None:
@@ -220,6 +253,40 @@ class MADDPG(Algorithm):
     def round_stats(self, batch: TensorDictBase) -> dict[str, float]:
         sigmas = [float(exploration.sigma) for exploration in self.explorations.values()]
         return {"sigma": sum(sigmas) / len(sigmas)}
+
+
+def with_residual_state(keys: list, groups: dict[str, Agents]) -> list:
+    """``keys`` and the state a residual actor reads (position, velocity, goal) of every
+    group, at ``s`` and under ``"next"``, those it lacks."""
+    step = [(group, name) for group in groups for name in RESIDUAL_STATE_KEYS]
+    have = {unravel_key(key) for key in keys}
+    return keys + [key for key in step + [("next", *k) for k in step] if key not in have]
+
+
+def check_residual_env(cfg: DictConfig, env: EnvBase) -> None:
+    """Raise :class:`ConfigError` unless every group of ``env`` publishes the state the
+    residual actors read (a goal per agent) and the go-to-goal force controller is its
+    scenario's (:func:`~torchrl_safe_marl.envs.scripted.scripted_controller`: an action
+    that is a force in the world's axes, not the unicycle's speed and turn rate or the
+    UAV's pitch and yaw).
+    """
+    scenario = cfg.env.scenario
+    keys = env.observation_spec.keys(True)
+    for group in groups_of(env):
+        missing = [name for name in RESIDUAL_STATE_KEYS if (group, name) not in keys]
+        if missing:
+            raise ConfigError(
+                f"algo.residual=true acts on top of the go-to-goal controller, which reads each "
+                f"agent's {', '.join(missing)}: env.scenario={scenario} publishes no "
+                f"{', '.join(repr((group, name)) for name in missing)} (a scenario with goals: swarm)"
+            )
+        if not isinstance(scripted_controller(scenario, cfg.env, group), GoToGoalController):
+            raise ConfigError(
+                f"algo.residual=true adds a correction to the go-to-goal force action, which "
+                f"env.scenario={scenario} with env.action_format={cfg.env.get('action_format')} "
+                "does not take (its action is no force in the world's axes): use env=swarm "
+                "with env.action_format=force"
+            )
 
 
 def fused_adam(params: TensorDictParams, lr: float) -> torch.optim.Adam:
