@@ -210,7 +210,6 @@ class SafetyLayerConfig(SafetyConfig):
     thresholds: Any = MISSING  # one C_k for all constraints, or one a constraint
     margin: float = MISSING
     iterations: int = MISSING
-    reciprocal: bool = MISSING
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
 
 
