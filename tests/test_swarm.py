@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from app_config import TINY_RUN, compose_config
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_safe_marl import evaluate
 from torchrl_safe_marl.envs import ParticleEnv
 from torchrl_safe_marl.envs.scenarios import make_scenario
 from torchrl_safe_marl.envs.scenarios.swarm import arena_side
+from torchrl_safe_marl.train import train
 
 
 def _reset(n_agents: int, num_envs: int = 16, seed: int = 0, **options):
@@ -97,3 +102,17 @@ def test_a_bad_density_or_max_travel_fails_in_one_line_naming_it(option: str, va
     with pytest.raises(ValueError, match=f"^{option} must be a positive number, got") as error:
         make_scenario("swarm", **{option: value})
     assert "\n" not in str(error.value)
+
+
+@pytest.mark.usefixtures("single_thread")
+def test_a_swarm_checkpoint_trained_at_8_agents_is_evaluated_at_128(tmp_path: Path) -> None:
+    tiny = [
+        *TINY_RUN, "env=swarm", "safety=layer", "algo.residual=true", "critic=knn", "critic.k=3",
+        "collector.total_frames=200", "logger=none", "env.max_steps=40",
+    ]  # fmt: skip
+    train(compose_config(tiny, tmp_path))
+    options = ["episodes=2", "plots=0", "env.n_agents=128", "env.density=2"]
+    results = evaluate.main([f"checkpoint={tmp_path}", *options])
+    for policy in ("checkpoint", "scripted"):  # trees find the neighbours of 128 agents
+        assert {"safety_rate", "reach_rate", "success_rate"} <= set(results[policy])
+        assert all(np.isfinite(value) for value in results[policy].values())
