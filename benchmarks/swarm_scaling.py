@@ -65,6 +65,8 @@ def protocol_config(
     env = {**PROTOCOL, "n_agents": n_agents, "density": density}
     if scenario == "swarm":
         env.update(SWARM_PROTOCOL)
+    else:  # the UAV: its own sizes and speeds, goals within the same reach
+        env["max_travel"] = SWARM_PROTOCOL["max_travel"]
     return OmegaConf.merge(
         base, {"env": {**env, "constraints": True}, "eval": {"episodes": worlds}}
     )
