@@ -13,6 +13,7 @@ communication channel (``dim_c`` values, mpe2's ``world.dim_c``).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
@@ -232,6 +233,32 @@ def non_negative(name: str, value: float) -> float:
     if not value >= 0.0:
         raise ValueError(f"{name} must be non-negative, got {value}")
     return value
+
+
+def positive(name: str, value: float | None, allow_none: bool = False) -> float | None:
+    """``value`` as a positive finite float (``None`` kept where ``allow_none``): an arena
+    density, a distance.
+
+    Raises:
+        ValueError: naming the parameter ``name`` and the value, in one line.
+
+    Examples:
+        >>> positive("density", "0.5")
+        0.5
+        >>> positive("density", 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: density must be a positive number, got 0
+    """
+    if value is None and allow_none:
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and number > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return number
 
 
 def every_agent(values: np.ndarray, n_agents: int) -> np.ndarray:

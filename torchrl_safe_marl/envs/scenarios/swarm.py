@@ -50,7 +50,7 @@ import math
 import numpy as np
 
 from torchrl_safe_marl.envs.neighbours import k_nearest, use_tree
-from torchrl_safe_marl.envs.scenarios.base import non_negative
+from torchrl_safe_marl.envs.scenarios.base import non_negative, positive
 from torchrl_safe_marl.envs.scenarios.constraints import agent_candidates
 from torchrl_safe_marl.envs.scenarios.local_observation import nearest_first, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
@@ -68,23 +68,6 @@ def arena_side(n_agents: int, density: float) -> float:
         45.254833995939045
     """
     return math.sqrt(n_agents / density)
-
-
-def _positive(name: str, value: float | None, allow_none: bool = False) -> float | None:
-    """``value`` as a positive finite float (``None`` kept where allowed).
-
-    Raises:
-        ValueError: naming the parameter ``name``.
-    """
-    if value is None and allow_none:
-        return None
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = math.nan
-    if not (math.isfinite(number) and number > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return number
 
 
 class Swarm(TargetScenario):
@@ -172,16 +155,16 @@ class Swarm(TargetScenario):
             constraint_margin,
             goal_radius,
         )
-        self.density = _positive("density", density)
-        self.max_travel = _positive("max_travel", max_travel, allow_none=True)
-        self.agent_size = _positive("agent_size", agent_size)
+        self.density = positive("density", density)
+        self.max_travel = positive("max_travel", max_travel, allow_none=True)
+        self.agent_size = positive("agent_size", agent_size)
         self.min_separation = non_negative("min_separation", min_separation)
-        self.dt = _positive("dt", dt)
-        self.damping = _positive("damping", damping)
+        self.dt = positive("dt", dt)
+        self.damping = positive("damping", damping)
         if self.damping >= 1:
             raise ValueError(f"damping must be in (0, 1), got {damping}")
-        self.accel = _positive("accel", accel)
-        self.max_speed = _positive("max_speed", max_speed)
+        self.accel = positive("accel", accel)
+        self.max_speed = positive("max_speed", max_speed)
         self.progress_reward = non_negative("progress_reward", progress_reward)
         self.reach_reward = non_negative("reach_reward", reach_reward)
         self.collision_penalty = non_negative("collision_penalty", collision_penalty)
@@ -198,7 +181,7 @@ class Swarm(TargetScenario):
                 f"got {num_obstacle_neighbors}"
             )
         self.num_obstacle_neighbors = int(num_obstacle_neighbors)
-        self.radius = _positive("radius", radius, allow_none=True)
+        self.radius = positive("radius", radius, allow_none=True)
         self.side = arena_side(self.n_agents, self.density)
         self.prev_distance = np.zeros((0, self.n_agents))  # [B, N] before the last step
         self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state

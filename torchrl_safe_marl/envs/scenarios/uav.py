@@ -81,12 +81,10 @@ rates of :mod:`~torchrl_safe_marl.training.metrics` read it at the episode's end
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from torchrl_safe_marl.envs.actuators import ThrustActuator
-from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative
+from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative, positive
 from torchrl_safe_marl.envs.scenarios.constraints import stopping_points
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
@@ -141,23 +139,6 @@ def arena_boxes(scale: float | None, uav_size: float) -> tuple[Box, Box]:
     agents = ((-scale, -scale, uav_size), (scale, scale, top))
     obstacles = ((-0.9 * scale, -0.9 * scale, 0.0), (0.9 * scale, 0.9 * scale, 0.9 * scale))
     return agents, obstacles
-
-
-def _positive_or_none(name: str, value: float | None) -> float | None:
-    """``value`` as a positive finite float, or ``None``.
-
-    Raises:
-        ValueError: naming the parameter ``name`` and the value, in one line.
-    """
-    if value is None:
-        return None
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = math.nan
-    if not (math.isfinite(number) and number > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return number
 
 
 class UAV(TargetScenario):
@@ -256,8 +237,8 @@ class UAV(TargetScenario):
         self.reward_kind = reward
         self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self.ground = ground
-        self.density = _positive_or_none("density", density)
-        self.max_travel = _positive_or_none("max_travel", max_travel)
+        self.density = positive("density", density, allow_none=True)
+        self.max_travel = positive("max_travel", max_travel, allow_none=True)
         scale = None
         if self.density is not None:
             if not self.uav_size < 1.0:
