@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -208,6 +209,59 @@ def test_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch) -> None:
     assert load_checkpoint(tmp_path / "last.pt")["counters"]["frames"] == 100
 
 
+def test_full_disk_in_torch_save_is_one_line_naming_the_directory_and_free_space(
+    tmp_path, monkeypatch
+) -> None:
+    first = save_checkpoint(tmp_path, 100, _minimal_state())
+
+    def stop_short(state, path):  # what torch's zip writer raises on ENOSPC
+        Path(path).write_bytes(b"PK\x03\x04 partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 123 vs 456")
+
+    monkeypatch.setattr(checkpoint.torch, "save", stop_short)
+    monkeypatch.setattr(
+        shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 4096, 4096)
+    )
+    with pytest.raises(CheckpointError) as raised:
+        save_checkpoint(tmp_path, 200, _minimal_state())
+    message = str(raised.value)
+    assert "\n" not in message
+    assert message.startswith(f"cannot write the checkpoint {tmp_path / 'checkpoint_000000200.pt'}")
+    assert "unexpected pos 123 vs 456" in message
+    assert f"4,096 bytes free in {tmp_path}" in message
+    assert message.endswith(f"the previous checkpoint {first} is intact")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint_000000100.pt", "last.pt"]
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path / "last.pt")["counters"]["frames"] == 100
+    assert load_checkpoint(first)["counters"]["frames"] == 100
+
+
+def test_command_line_full_disk_ends_the_run_in_one_line(tmp_path, monkeypatch) -> None:
+    run_dir = tmp_path / "run"
+    saved = torch.save
+
+    def full_disk(state, path, *args, **kwargs):
+        if Path(path).name.startswith("checkpoint_"):
+            raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 1 vs 2")
+        saved(state, path, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint.torch, "save", full_disk)
+    monkeypatch.setattr(
+        shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 512, 512)
+    )
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    argv = ["train", *TINY_RUN, "collector.total_frames=200", f"hydra.run.dir={run_dir}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as raised:
+        train_app.main()
+    message = str(raised.value)
+    assert message.startswith(
+        f"checkpoint error: cannot write the checkpoint {run_dir / 'checkpoints'}"
+    )
+    assert f"512 bytes free in {run_dir / 'checkpoints'}" in message and "\n" not in message
+    assert list((run_dir / "checkpoints").iterdir()) == []  # no temporary file left
+
+
 def test_run_dir_that_cannot_be_created_or_written_is_one_line(tmp_path, monkeypatch) -> None:
     (tmp_path / "file").write_text("")
     with pytest.raises(ConfigError, match=r"run_dir=.*file/run cannot be created: .*file is not a"):
@@ -321,6 +375,29 @@ def test_sigterm_checkpoints_between_intervals_and_resume_auto_goes_on_exactly(
     curve = Curve()
     Experiment(compose_config([*EXACT, "resume=auto"], tmp_path), [curve]).run()
     _assert_same_curve(curve.points, uninterrupted[4:], [500, 600])
+
+
+def test_resume_auto_on_a_finished_run_says_so_and_exits_0(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    tiny = [*TINY_RUN, "collector.total_frames=200", "logger=none"]
+    train(compose_config(tiny, run_dir))
+    before = sorted((run_dir / "checkpoints").iterdir())
+
+    def must_not_build(*args, **kwargs):
+        raise AssertionError("a finished run built an Experiment (and would evaluate)")
+
+    monkeypatch.setattr(train_app, "Experiment", must_not_build)
+    argv = ["train", *tiny, f"hydra.run.dir={run_dir}", "resume=auto"]
+    monkeypatch.setattr(sys, "argv", argv)
+    capsys.readouterr()
+    train_app.main()  # returns: the process exits with status 0
+    newest = run_dir / "checkpoints" / "checkpoint_000000200.pt"
+    assert capsys.readouterr().out.strip() == (
+        f"resume=auto: the run in {run_dir} has finished ({newest} holds 200 frames of "
+        "collector.total_frames=200); nothing to train (a larger collector.total_frames "
+        "trains it on)"
+    )
+    assert sorted((run_dir / "checkpoints").iterdir()) == before
 
 
 def test_a_version_1_checkpoint_still_resumes(uninterrupted_run, tmp_path) -> None:

@@ -6,9 +6,9 @@ checkpoints. TensorBoard curves go to ``<run_dir>/tensorboard`` and checkpoints 
 ``<run_dir>/checkpoints``.
 
 ``resume=PATH`` continues from a checkpoint, ``resume=auto`` from the run directory's
-newest one (or starts afresh). Ctrl-C (SIGINT) or SIGTERM ends the round, writes a
-checkpoint and exits with status 128 + the signal's number, printing the command that
-resumes the run.
+newest one (or starts afresh; a run that has already finished says so and exits 0).
+Ctrl-C (SIGINT) or SIGTERM ends the round, writes a checkpoint and exits with status
+128 + the signal's number, printing the command that resumes the run.
 """
 
 from __future__ import annotations
@@ -22,17 +22,26 @@ import hydra
 from omegaconf import DictConfig
 
 from torchrl_safe_marl.config_dir import CONFIG_PATH
-from torchrl_safe_marl.training.checkpoint import CheckpointError
+from torchrl_safe_marl.data_files import CheckpointError
 from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.interruption import Interrupted
+from torchrl_safe_marl.training.run_files import finished_run
 
 # overrides the resume command sets itself
 RESUME_KEYS = ("resume", "hydra.run.dir", "run_dir")
 
 
 def train(cfg: DictConfig) -> dict[str, float]:
-    """Run one training job; returns the final evaluation metrics."""
+    """Run one training job; returns the final evaluation metrics.
+
+    With ``resume=auto``, a run that has already finished (:func:`finished_run`) says so
+    and returns no metrics (``{}``), without building or evaluating anything.
+    """
+    finished = finished_run(cfg)
+    if finished is not None:
+        print(finished, flush=True)
+        return {}
     return Experiment(cfg).run()
 
 
@@ -56,7 +65,8 @@ def _task_overrides() -> list[str]:
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def main(cfg: DictConfig) -> float:
-    """Hydra app; returns the final evaluation reward (for sweepers).
+    """Hydra app; returns the final evaluation reward (for sweepers), NaN for a run that
+    ``resume=auto`` finds finished (it exits with status 0 and evaluates nothing).
 
     A config value that cannot be used (a size that does not fit in memory, a run
     directory that cannot be written) or a checkpoint that cannot be read or written ends
@@ -65,7 +75,7 @@ def main(cfg: DictConfig) -> float:
     prints where its checkpoint is and how to resume.
     """
     try:
-        return train(cfg)["episode_reward"]
+        return train(cfg).get("episode_reward", float("nan"))
     except Interrupted as stop:
         print(
             f"{stop}\nresume with: {resume_command(cfg.run_dir, _task_overrides())}",

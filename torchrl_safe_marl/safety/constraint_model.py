@@ -19,7 +19,6 @@ tensordict, which is what :class:`~torchrl_safe_marl.safety.layer.SafetyLayer` r
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -29,8 +28,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
+from torchrl_safe_marl.data_files import CheckpointError, read_data, save_data
 from torchrl_safe_marl.envs.actuators import Actuator
-from torchrl_safe_marl.training.checkpoint import CheckpointError, read_data
 
 __all__ = ["AnalyticConstraintModel", "ConstraintModelConfig", "LearnedConstraintModel"]
 
@@ -461,7 +460,12 @@ class LearnedConstraintModel(TensorDictModuleBase):
         """Save the weights and the configuration that rebuilds the model.
 
         The file holds data only (tensors, numbers, strings, tuples of strings), written
-        to a temporary file and renamed, so that it is never left truncated.
+        to a temporary file and renamed, so that it is never left truncated
+        (:func:`~torchrl_safe_marl.data_files.save_data`).
+
+        Raises:
+            CheckpointError: one line naming the file and the cause (and the free space,
+                for a full disk), when it cannot be written.
         """
         keys = {
             "group": self.group,
@@ -471,16 +475,11 @@ class LearnedConstraintModel(TensorDictModuleBase):
             "constraint_key": self.constraint_key,
             "partner_key": self.partner_key,
         }
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        try:
-            torch.save(
-                {"config": asdict(self.config), "keys": keys, "state_dict": self.state_dict()},
-                tmp,
-            )
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        save_data(
+            path,
+            {"config": asdict(self.config), "keys": keys, "state_dict": self.state_dict()},
+            "constraint model",
+        )
 
     @classmethod
     def load(cls, path: str | Path, **key_overrides: NestedKey) -> LearnedConstraintModel:
@@ -491,7 +490,7 @@ class LearnedConstraintModel(TensorDictModuleBase):
         ``(group, "constraint_jacobian")`` instead.
 
         The file is read with ``torch.load(weights_only=True)``
-        (:func:`~torchrl_safe_marl.training.checkpoint.read_data`): nothing in it runs.
+        (:func:`~torchrl_safe_marl.data_files.read_data`): nothing in it runs.
 
         Args:
             path: the file.

@@ -9,12 +9,13 @@ anything else before writing (:func:`check_data`), and :func:`load_checkpoint` r
 ``torch.load(weights_only=True)``, whose unpickler builds no other object and calls no
 function: a file that holds one (a pickled ``os.system`` call, say) is refused with one
 line naming the file, as is a truncated, corrupted or foreign file
-(:class:`CheckpointError`). :func:`read_data` does the same for any data file (the
-learned constraint model's ``constraint_model.pt``).
+(:class:`CheckpointError`). Reading and writing such files is
+:mod:`torchrl_safe_marl.data_files`' (the learned constraint model's
+``constraint_model.pt`` is one too); this module holds the checkpoint's format.
 
 A checkpoint is written to a temporary file in its directory and then renamed, so an
-interrupted or failed save (a full disk) never leaves a truncated checkpoint and the
-previous one stays as it was; each save gets its own name
+interrupted or failed save (a full disk, reported in one line naming the file and the
+free space) never leaves a truncated checkpoint and the previous one stays as it was; each save gets its own name
 (``checkpoint_<frames>.pt``), so no earlier checkpoint is overwritten; ``last.pt`` is the
 newest (a hard link to it where the file system has them, else a copy), replaced
 atomically too.
@@ -23,14 +24,10 @@ atomically too.
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
-import pickle
 import random
 import re
 import shutil
-import zipfile
-from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -38,50 +35,35 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchrl_safe_marl.data_files import (
+    CheckpointError,
+    MissingCheckpoint,
+    check_data,
+    read_data,
+    replace_atomically,
+    write_failure,
+)
+
+__all__ = [
+    "CheckpointError",
+    "MissingCheckpoint",
+    "check_data",
+    "load_checkpoint",
+    "newest_checkpoint",
+    "read_data",
+    "resolve_checkpoint",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "to_data",
+    "to_numpy",
+]
+
 CHECKPOINT_VERSION = 2
 # version 1: the networks, optimisers, exploration state, counters and config;
 # version 2 adds the run's state for an exact resume ("run") and optionally "buffer"
 READABLE_VERSIONS = (1, 2)
 CHECKPOINT_PATTERN = re.compile(r"checkpoint_(\d+)\.pt")
-DATA = (
-    "tensors, numbers, strings and plain containers (dicts, lists, tuples); "
-    "nothing in the file was run"
-)
-
-
-class CheckpointError(Exception):
-    """A checkpoint (or another data file) that cannot be read or written: one line,
-    naming the file and what is wrong with it."""
-
-
-class MissingCheckpoint(CheckpointError, FileNotFoundError):
-    """No checkpoint where one was given."""
-
-
-# ------------------------------------------------------------------------ plain data
-
-_LEAVES = (torch.Tensor, str, bytes, int, float, bool, type(None), torch.dtype, torch.device)
-
-
-def check_data(value: Any, where: str = "") -> None:
-    """Raise ``TypeError`` naming the first entry of ``value`` that is not plain data.
-
-    Plain data: tensors, numbers, strings, bytes, ``None``, dtypes and devices, in dicts
-    (with string or number keys), lists, tuples and ``torch.Size``.
-    """
-    if isinstance(value, _LEAVES):
-        return
-    if type(value) in (dict, OrderedDict):
-        for key, item in value.items():
-            if not isinstance(key, str | int):
-                raise TypeError(f"{where or 'the state'} has a key of type {type(key).__name__}")
-            check_data(item, f"{where}.{key}" if where else str(key))
-        return
-    if type(value) in (list, tuple, torch.Size):
-        for index, item in enumerate(value):
-            check_data(item, f"{where}[{index}]")
-        return
-    raise TypeError(f"{where or 'the state'} is a {type(value).__module__}.{type(value).__name__}")
 
 
 def to_data(value: Any) -> Any:
@@ -140,28 +122,6 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 # ---------------------------------------------------------------------------- files
 
 
-def _gb(nbytes: int) -> str:
-    return f"{nbytes / 1e9:,.1f} GB" if nbytes >= 1e9 else f"{nbytes / 1e6:,.0f} MB"
-
-
-def _remove(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        path.unlink()
-
-
-def _write_failure(path: Path, error: OSError, previous: Path | None) -> CheckpointError:
-    reason = error.strerror or str(error) or type(error).__name__
-    if error.errno in (errno.ENOSPC, errno.EDQUOT):
-        with contextlib.suppress(OSError):
-            reason += f" ({_gb(shutil.disk_usage(path.parent).free)} free)"
-    kept = (
-        f"; the previous checkpoint {previous} is intact"
-        if previous is not None
-        else "; no earlier checkpoint of this run"
-    )
-    return CheckpointError(f"cannot write the checkpoint {path}: {reason}{kept}")
-
-
 def save_checkpoint(directory: Path, frames: int, state: dict[str, Any]) -> Path:
     """Write ``state`` as ``directory/checkpoint_<frames>.pt`` and ``last.pt``.
 
@@ -185,38 +145,35 @@ def save_checkpoint(directory: Path, frames: int, state: dict[str, Any]) -> Path
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise _write_failure(path, error, previous) from error
-    for target, write in (
-        (path, lambda tmp: torch.save(state, tmp)),
-        (last, lambda tmp: _link_or_copy(path, tmp)),
-    ):
-        tmp = target.with_name(target.name + ".tmp")
-        try:
-            write(tmp)
-            _fsync(tmp)
-            os.replace(tmp, target)
-        except OSError as error:
-            _remove(tmp)
-            if target == last:  # the new checkpoint is whole; last.pt is the previous one
-                previous = path
-            raise _write_failure(target, error, previous) from error
-        except BaseException:
-            _remove(tmp)
-            raise
+        raise _kept(write_failure(path, error, "checkpoint"), previous) from error
+    try:
+        replace_atomically(path, lambda tmp: torch.save(state, tmp), "checkpoint")
+    except CheckpointError as error:
+        raise _kept(error, previous) from error.__cause__
+    try:
+        replace_atomically(last, lambda tmp: _link_or_copy(path, tmp), "checkpoint")
+    except CheckpointError as error:  # the new checkpoint is whole; last.pt is the previous one
+        raise _kept(error, path) from error.__cause__
     return path
 
 
+def _kept(error: CheckpointError, previous: Path | None) -> CheckpointError:
+    """``error`` saying which checkpoint a failed save left intact."""
+    kept = (
+        f"; the previous checkpoint {previous} is intact"
+        if previous is not None
+        else "; no earlier checkpoint of this run"
+    )
+    return CheckpointError(f"{error}{kept}")
+
+
 def _link_or_copy(source: Path, target: Path) -> None:
-    _remove(target)
+    with contextlib.suppress(OSError):
+        target.unlink()
     try:
         os.link(source, target)
     except OSError:
         shutil.copyfile(source, target)
-
-
-def _fsync(path: Path) -> None:
-    with open(path, "rb") as file:
-        os.fsync(file.fileno())
 
 
 def newest_checkpoint(directory: Path | str) -> Path | None:
@@ -230,53 +187,6 @@ def newest_checkpoint(directory: Path | str) -> Path | None:
         if (match := CHECKPOINT_PATTERN.fullmatch(path.name)) and path.is_file()
     ]
     return max(found)[1] if found else None
-
-
-def read_data(path: str | Path, what: str = "checkpoint") -> Any:
-    """The content of a file written by ``torch.save`` that holds plain data only.
-
-    Read with ``torch.load(weights_only=True)``: no object but tensors, numbers,
-    strings and containers is built and no function is called.
-
-    Raises:
-        MissingCheckpoint: there is no file at ``path``.
-        CheckpointError: the file is empty, truncated, corrupted, not a PyTorch file, or
-            holds anything but plain data; one line naming the file.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingCheckpoint(f"no {what} at {path}")
-
-    def refuse(reason: str) -> CheckpointError:
-        return CheckpointError(f"{path} is not a usable {what}: {reason}")
-
-    try:
-        size = path.stat().st_size
-        if size == 0:
-            raise refuse("the file is empty")
-        if not zipfile.is_zipfile(path):
-            raise refuse(
-                f"not a PyTorch file ({size:,} bytes without the zip archive torch.save "
-                "writes): truncated, corrupted or another kind of file"
-            )
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except CheckpointError:
-        raise
-    except pickle.UnpicklingError as error:
-        cause = str(error.__context__ or error)
-        found = re.search(r"GLOBAL (\S+)", cause)
-        held = f"a Python object ({found.group(1)})" if found else "content other than data"
-        raise refuse(f"it holds {held}; a {what} may hold only {DATA}") from None
-    except OSError as error:
-        raise refuse(error.strerror or str(error)) from None
-    except (RuntimeError, EOFError, ValueError, KeyError, IndexError, TypeError) as error:
-        first = next((line for line in str(error).splitlines() if line.strip()), "")
-        raise refuse(f"truncated or corrupted ({first[:200] or type(error).__name__})") from None
-    try:
-        check_data(content)
-    except TypeError as error:
-        raise refuse(f"{error}; a {what} may hold only {DATA}") from None
-    return content
 
 
 def resolve_checkpoint(path: str | Path) -> Path:

@@ -1,6 +1,7 @@
 """The files of a run and what it allocates: the run directory checked before anything
-is written, the checkpoint ``resume`` names, a killed run's stale replay files, and
-failed allocations as one-line config errors.
+is written, the checkpoint ``resume`` names (and whether ``resume=auto`` finds the run
+finished), a killed run's stale replay files, and failed allocations as one-line config
+errors.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from torchrl_safe_marl.training.checkpoint import newest_checkpoint
+from torchrl_safe_marl.training.checkpoint import CHECKPOINT_PATTERN, newest_checkpoint
 from torchrl_safe_marl.training.config import ConfigError
 
 # the messages of allocations that failed (torch's CPU and CUDA allocators, mmap)
@@ -100,3 +101,26 @@ def resume_path(cfg: DictConfig) -> Path | None:
         )
         return found
     return Path(cfg.resume)
+
+
+def finished_run(cfg: DictConfig) -> str | None:
+    """The line ``resume=auto`` prints for a run that has already finished; ``None`` when
+    ``cfg.resume`` is not ``auto`` or the run has more to train.
+
+    A run has finished when its newest checkpoint holds ``collector.total_frames`` frames
+    or more. Its frames are in its name (``checkpoint_<frames>.pt``), so nothing is read.
+    """
+    if str(cfg.resume) != "auto":
+        return None
+    found = newest_checkpoint(Path(cfg.run_dir) / "checkpoints")
+    if found is None:
+        return None
+    frames = int(CHECKPOINT_PATTERN.fullmatch(found.name).group(1))
+    total = int(cfg.collector.total_frames)
+    if frames < total:
+        return None
+    return (
+        f"resume=auto: the run in {cfg.run_dir} has finished ({found} holds {frames:,} frames "
+        f"of collector.total_frames={total:,}); nothing to train (a larger "
+        "collector.total_frames trains it on)"
+    )
