@@ -125,6 +125,63 @@ def test_each_lagrangian_term_reaches_only_its_own_networks() -> None:
             assert touched == (name in owners), (term, name)
 
 
+def _old_actor_loss(loss: MADDPGLagrangianLoss, batch: TensorDict) -> torch.Tensor:
+    """The actor loss as computed before the actor ran once: one forward per critic."""
+    index = loss.reward_loss._find_neighbours(batch)
+    reward_actor, _ = loss.reward_loss._loss_actor(batch, index)
+    cost_actor, _ = loss.cost_loss._loss_actor(batch, index)
+    lagrange = float(loss.multiplier.value)
+    return (reward_actor - lagrange * cost_actor) / (1.0 + lagrange)
+
+
+def _actor_gradients(loss: MADDPGLagrangianLoss, value: torch.Tensor) -> list[torch.Tensor]:
+    params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    return list(torch.autograd.grad(value, params))
+
+
+@pytest.mark.parametrize(
+    ("others_actions", "policy_reg_coef"), [("batch", 0.0), ("batch", 0.1), ("policy", 0.0)]
+)
+def test_lagrangian_actor_loss_and_gradients_equal_one_forward_per_critic(
+    others_actions: str, policy_reg_coef: float
+) -> None:
+    torch.manual_seed(0)
+    actor = make_actor(OBS, ACT, N, write_preactivation=True)
+    critic, cost_critic = (make_critic("centralized", OBS, ACT, N) for _ in range(2))
+    loss = MADDPGLagrangianLoss(
+        actor,
+        critic,
+        cost_critic,
+        LagrangeMultiplier(cost_limit=0.0, initial_value=2.0),
+        others_actions=others_actions,
+        policy_reg_coef=policy_reg_coef,
+    )
+    loss.make_value_estimator(gamma=0.9)
+    batch = _batch()
+    expected = _old_actor_loss(loss, batch.clone())
+    actor_loss = loss(batch.clone())["loss_actor"]
+    torch.testing.assert_close(actor_loss, expected)
+    for got, want in zip(
+        _actor_gradients(loss, actor_loss), _actor_gradients(loss, expected), strict=True
+    ):
+        torch.testing.assert_close(got, want)
+
+
+def test_lagrangian_loss_runs_the_actor_once_per_call() -> None:
+    loss, _ = _losses(1.0)
+    actor = loss.reward_loss.actor_network
+    calls = []
+    handle = actor.register_forward_hook(lambda *args: calls.append(1))
+    try:
+        loss(_batch())
+        assert len(calls) == 1  # the actor term's forward; the TD targets use the target actor
+        calls.clear()
+        _old_actor_loss(loss, _batch())
+        assert len(calls) == 2  # what it was: once per critic
+    finally:
+        handle.remove()
+
+
 def test_cost_critic_learns_the_cost_not_the_reward() -> None:
     loss, _ = _losses(0.0)
     batch = _batch()

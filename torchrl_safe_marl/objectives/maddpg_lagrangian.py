@@ -10,11 +10,13 @@ Q^c_i(x, a) learns the discounted cost return with the same TD(0) target
 
 the scaling by 1 + λ keeping the step size of the actor bounded as λ grows (as in
 OmniSafe's DDPG-Lag). λ itself is not learned by gradient: the algorithm updates it
-from measured cost returns (:class:`~.LagrangeMultiplier`).
+from measured cost returns (:class:`~.LagrangeMultiplier`). The actors run once a
+minibatch: both critics' actor terms read the same actions.
 """
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives.common import LossModule
@@ -107,8 +109,7 @@ class MADDPGLagrangianLoss(LossModule):
         next_index = reward._find_neighbours(tensordict.get("next"))
         loss_value, metadata = reward._loss_value(tensordict, index, next_index)
         loss_cost_value, cost_metadata = cost._loss_value(tensordict, index, next_index)
-        loss_reward_actor, _ = reward._loss_actor(tensordict, index)  # −Q (+ regularizer)
-        loss_cost_actor, _ = cost._loss_actor(tensordict, index)  # −Q^c
+        loss_reward_actor, loss_cost_actor = self._actor_terms(tensordict, index)
         lagrange = float(self.multiplier.value)
         loss_actor = (loss_reward_actor - lagrange * loss_cost_actor) / (1.0 + lagrange)
         return TensorDict(
@@ -122,3 +123,56 @@ class MADDPGLagrangianLoss(LossModule):
             },
             batch_size=[],
         )
+
+    def _actor_terms(
+        self, tensordict: TensorDictBase, index: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``−Q`` (+ regularizer) and ``−Q^c`` of the actors' actions, reduced.
+
+        What each :class:`~.MADDPGLoss`'s ``_loss_actor`` computes, with the actor run
+        once for both: the two losses share the actor and its parameters, so its
+        actions (and their gradient path) are the same for both critics.
+        """
+        reward, cost = self.reward_loss, self.cost_loss
+        action_key = reward.tensor_keys.action
+        td_copy = tensordict.select(
+            *reward.actor_network.in_keys,
+            *reward.value_network.in_keys,
+            *cost.value_network.in_keys,
+            action_key,
+            strict=False,
+        ).detach()
+        batch_action = td_copy.get(action_key)  # [*, N, A]
+        td_copy = reward.actor_network(td_copy)  # the one actor forward
+        policy_action = td_copy.get(action_key)  # [*, N, A]
+        terms = []
+        for loss in (reward, cost):
+            # each critic reads its own shallow copy, with its own neighbour index key
+            td_loss = loss._with_neighbours(td_copy.copy(), index)
+            value_key = loss.tensor_keys.state_action_value
+            if loss.others_actions == "policy":
+                value = loss._detached_value_network(td_loss).get(value_key)  # [*, N, 1]
+            else:
+                value = loss._substituted_value(td_loss, batch_action, policy_action)
+            term = -value.squeeze(-1)  # [*, N]
+            if loss.policy_reg_coef != 0.0:  # the reward loss's only
+                preactivation = td_loss.get(loss.tensor_keys.action_preact, None)
+                if preactivation is None:
+                    raise KeyError(
+                        f"policy_reg_coef > 0 needs the actor's pre-tanh output at "
+                        f"{loss.tensor_keys.action_preact!r}; build the actor with "
+                        "make_actor(..., write_preactivation=True) or change the key with "
+                        "loss.set_keys(action_preact=...)."
+                    )
+                term = term + loss.policy_reg_coef * preactivation.pow(2).mean(-1)
+            term = loss._reduce(term, tensordict)
+            loss._clear_weakrefs(
+                tensordict,
+                term,
+                "value_network_params",
+                "target_value_network_params",
+                "target_actor_network_params",
+                "actor_network_params",
+            )
+            terms.append(term)
+        return terms[0], terms[1]
