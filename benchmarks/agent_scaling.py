@@ -63,6 +63,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from timing import interleaved_rates, markdown_table  # noqa: E402
 from train_throughput import BudgetedRun, build_ours  # noqa: E402
 
+from torchrl_safe_marl.envs.groups import base_env  # noqa: E402
 from torchrl_safe_marl.training import builders  # noqa: E402
 
 TARGET_SHARE = 3 / 50  # N=50's frames/s against N=3's: flat cost per agent-step
@@ -125,7 +126,7 @@ def measure_one(n_agents: int, args: argparse.Namespace) -> dict[str, float]:
         if elapsed > args.warm_up and round_.updates:
             rounds.append(round_)
     loop.collector.shutdown()
-    env = builders.base_env(builders.build_env(cfg, seed=cfg.seed))
+    env = base_env(builders.build_env(cfg, seed=cfg.seed))
     return {
         "frames_per_s": statistics.median(r.frames / r.round_s for r in rounds),
         "updates_per_s": statistics.median(r.updates / r.update_s for r in rounds),

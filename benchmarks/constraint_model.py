@@ -53,6 +53,7 @@ from safety_cost import compose_config  # noqa: E402
 from timing import markdown_table  # noqa: E402
 
 from torchrl_safe_marl.envs import ParticleEnv, make_env  # noqa: E402
+from torchrl_safe_marl.envs.groups import agents_of  # noqa: E402
 from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController  # noqa: E402
 from torchrl_safe_marl.safety import (  # noqa: E402
     AnalyticConstraintModel,
@@ -105,7 +106,7 @@ def collisions_per_episode(
 ) -> float:
     """Collisions per episode (summed over agents and steps) under uniformly random actions."""
     env = make_env(OmegaConf.to_container(cfg.env, resolve=True), seed=seed, num_envs=worlds)
-    group = builders.agents_of(env).group
+    group = agents_of(env).group
     if layer is not None:
         env = TransformedEnv(env, SafetyTransform(layer))
     torch.manual_seed(seed)
@@ -153,7 +154,7 @@ def scripted_uav_flight(
         collisions per episode and progress towards the targets.
     """
     env = make_env(OmegaConf.to_container(env_cfg, resolve=True), seed=seed, num_envs=worlds)
-    group = builders.agents_of(env).group
+    group = agents_of(env).group
     policy = TargetSeekingUAVController(group=group)
     if model is not None:
         layer = SafetyLayer(
@@ -182,7 +183,7 @@ def pretrain_options(cfg: DictConfig, env: ParticleEnv) -> dict:
     What ``training/builders.py::build_constraint_model`` passes with ``fit=True``.
     """
     pretrain = cfg.safety.pretrain
-    group = builders.agents_of(env).group
+    group = agents_of(env).group
     behaviour = {}
     if pretrain.behaviour == "scripted":
         if cfg.env.scenario != "uav":
@@ -226,7 +227,7 @@ def uav_rows(
     cfg = compose_config([*base, *overrides])
     episodes = max(1, round(transitions / (cfg.env.max_steps * n_agents)))
     env = make_env(OmegaConf.to_container(cfg.env, resolve=True), seed=cfg.seed)  # the fits'
-    group = builders.agents_of(env).group
+    group = agents_of(env).group
     actuator = env.scenario.actuator()
     # the benchmark's own transitions: the plain run, flattened (its partners' observations kept)
     flights = collect_transitions(
@@ -321,7 +322,7 @@ def random_action_table(args: argparse.Namespace) -> str:
             f"transitions; fitted in {seconds:.0f} s\n{report.summary()}\n",
             flush=True,
         )
-        group = builders.agents_of(env).group
+        group = agents_of(env).group
         analytic = builders.build_safety(cfg, env, AnalyticConstraintModel(group=group))
         layers = {
             "random actions": None,

@@ -8,6 +8,7 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, open_dict
 
+from torchrl_safe_marl.envs.groups import groups_of
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.metrics import evaluate
 
@@ -66,5 +67,5 @@ def random_policy_reward(cfg: DictConfig) -> float:
     def random_policy(td):
         return td.update(action_spec.rand())
 
-    groups = dict.fromkeys(builders.groups_of(eval_env), {})
+    groups = dict.fromkeys(groups_of(eval_env), {})
     return evaluate(eval_env, random_policy, groups, cfg.env.max_steps)["episode_reward"]

@@ -17,8 +17,9 @@ from torchrl_safe_marl import schema
 from torchrl_safe_marl.algorithms import ALGORITHMS
 from torchrl_safe_marl.config_dir import CONFIG_PATH
 from torchrl_safe_marl.envs import SCENARIOS
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.modules import CRITIC_KINDS, EXPLORATION_KINDS
-from torchrl_safe_marl.training.config import ConfigError, validate
+from torchrl_safe_marl.training.config import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,10 +12,10 @@ from tensordict import TensorDict
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.algorithms import MADDPGLagrangian
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.modules import make_actor, make_critic
 from torchrl_safe_marl.objectives import LagrangeMultiplier, MADDPGLagrangianLoss, MADDPGLoss
 from torchrl_safe_marl.train import train
-from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 
 N, OBS, ACT, BATCH = 3, 6, 2, 16

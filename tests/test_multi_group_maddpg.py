@@ -11,10 +11,11 @@ from tensordict import TensorDict
 
 from torchrl_safe_marl import evaluate
 from torchrl_safe_marl.algorithms import MADDPG
+from torchrl_safe_marl.envs.groups import agents_of, groups_of
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.modules import make_actor, make_critic
 from torchrl_safe_marl.objectives import MADDPGLoss, MultiGroupMADDPGLoss
 from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 
 # two groups whose sizes differ: 2 agents observing 5 and acting in 2, 1 agent 3 and 4
@@ -151,10 +152,10 @@ def test_one_group_algorithms_refuse_several_groups_naming_them(algo: str, tmp_p
 
 def test_groups_of_lists_every_group_with_its_sizes() -> None:
     env = builders.build_env(compose_config(["env=tag", "env.group_map=teams"]), seed=0)
-    groups = builders.groups_of(env)
+    groups = groups_of(env)
     assert [(g.group, g.n_agents) for g in groups.values()] == [("adversary", 3), ("agent", 1)]
     with pytest.raises(ValueError, match="needs one group"):
-        builders.agents_of(env)
+        agents_of(env)
 
 
 def test_each_group_acts_through_its_own_safety_layer(tmp_path: Path) -> None:

@@ -10,11 +10,11 @@ from app_config import compose_config, learning_run, random_policy_reward, steps
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.algorithms import Reinforce
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.report import read_scalars
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
-from torchrl_safe_marl.training.config import ConfigError
 
 TINY = [
     "algo=reinforce",

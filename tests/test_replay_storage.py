@@ -15,16 +15,17 @@ from test_train_app import TINY
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 
 from torchrl_safe_marl.algorithms import MADDPG, maddpg
+from torchrl_safe_marl.envs.groups import groups_of
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders, replay
-from torchrl_safe_marl.training.config import ConfigError
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _keys(env) -> list:
     """What MADDPG stores of a frame of ``env``."""
-    return MADDPG.replay_keys(builders.groups_of(env))
+    return MADDPG.replay_keys(groups_of(env))
 
 
 def _filled_buffer(overrides: list[str], frames: int = 60):

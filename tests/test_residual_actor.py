@@ -13,12 +13,13 @@ from tensordict.utils import unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe_marl.algorithms import MADDPG
+from torchrl_safe_marl.envs.groups import groups_of
 from torchrl_safe_marl.envs.scripted import go_to_goal_action
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.modules import AdaptiveParamNoise, AgentLinear
 from torchrl_safe_marl.modules.residual import make_residual_actor
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.metrics import evaluate
 
 ACTION = ("agents", "action")
@@ -103,7 +104,7 @@ def test_actor_loss_gradient_reaches_every_layer_of_a_nonzero_correction() -> No
 
 def test_replay_keys_hold_the_nominal_controllers_state_only_with_residual() -> None:
     algorithm, env = _algorithm()
-    groups = builders.groups_of(env)
+    groups = groups_of(env)
     with_state = {unravel_key(key) for key in MADDPG.replay_keys(groups, residual=True)}
     plain = {unravel_key(key) for key in MADDPG.replay_keys(groups)}
     next_state = {("next", *key) for key in STATE_KEYS}
@@ -168,7 +169,7 @@ def random_policy_metrics(cfg: DictConfig) -> dict[str, float]:
     def random_policy(td):
         return td.update(action_spec.rand())
 
-    groups = dict.fromkeys(builders.groups_of(eval_env), {})
+    groups = dict.fromkeys(groups_of(eval_env), {})
     return evaluate(eval_env, random_policy, groups, cfg.env.max_steps)
 
 
@@ -178,7 +179,7 @@ def nominal_policy_metrics(cfg: DictConfig) -> dict[str, float]:
     eval_env = builders.build_env(cfg, seed=cfg.seed + 10_000, num_envs=cfg.eval.episodes)
     model, _ = builders.build_constraint_model(cfg, eval_env, fit=False)
     algorithm = MADDPG(cfg, eval_env, builders.build_safety(cfg, eval_env, model))
-    groups = dict.fromkeys(builders.groups_of(eval_env), {})
+    groups = dict.fromkeys(groups_of(eval_env), {})
     return evaluate(eval_env, algorithm.evaluation_policy, groups, cfg.env.max_steps)
 
 

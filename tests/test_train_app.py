@@ -14,10 +14,11 @@ from torch.utils.tensorboard import SummaryWriter
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl.algorithms import MADDPG
+from torchrl_safe_marl.envs.groups import agents_of, groups_of
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
-from torchrl_safe_marl.training.config import ConfigError
 
 TINY = [
     *TINY_RUN,
@@ -191,7 +192,7 @@ def test_evaluate_behind_an_added_layer_or_without_the_runs_own(
 def test_a_random_team_replaces_only_that_teams_actions() -> None:
     cfg = compose_config(["env=tag_3v1", "env.num_envs=6"])
     env = builders.build_env(cfg, seed=0)
-    teams = builders.agents_of(env).teams
+    teams = agents_of(env).teams
 
     def still(td):
         return td.set(("agents", "action"), torch.zeros(6, 4, 2))
@@ -300,7 +301,7 @@ def test_replay_buffer_stores_the_action_named_by_algo_critic_action(
 ) -> None:
     env, rollout = _rollout_through_the_layer()
     assert rollout["next", "agents", "safety", "intervened"].any()
-    keys = MADDPG.replay_keys(builders.groups_of(env))
+    keys = MADDPG.replay_keys(groups_of(env))
     transitions = _stored(env, rollout, f"algo.critic_action={critic_action}")
     assert set(transitions.keys(True, True)) == set(rollout.select(*keys).keys(True, True))
     torch.testing.assert_close(transitions["agents", "action"], rollout[stored].reshape(-1, 3, 2))

@@ -8,6 +8,7 @@ from app_config import compose_config
 from tensordict import TensorDict
 
 from torchrl_safe_marl.envs import make_env
+from torchrl_safe_marl.envs.groups import agents_of
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.metrics import completed_episodes, first_episodes, mean_of
 
@@ -39,7 +40,7 @@ def test_chasing_in_one_group_reports_each_teams_reward() -> None:
     """3 v 1 in one group: the pursuers' and the evader's rewards add up to the total."""
     cfg = compose_config(["env=tag_3v1", "env.num_envs=8"])
     env = builders.build_env(cfg, seed=0)
-    teams = builders.agents_of(env).teams
+    teams = agents_of(env).teams
     assert teams == {"adversary": slice(0, 3), "agent": slice(3, 4)}
     torch.manual_seed(0)
     batch = env.rollout(

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from app_config import CONF, compose_config
 
+from torchrl_safe_marl.envs.groups import groups_of
 from torchrl_safe_marl.envs.scenarios import make_scenario
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.uav import UAV
@@ -121,7 +122,7 @@ def test_evaluation_reports_reach_and_success_rates_of_the_uavs() -> None:
     def random_policy(td):
         return td.update(action_spec.rand())
 
-    groups = dict.fromkeys(builders.groups_of(env), {})
+    groups = dict.fromkeys(groups_of(env), {})
     stats = evaluate(env, random_policy, groups, cfg.env.max_steps)
     assert {"reach_rate", "success_rate"} <= set(stats)
 

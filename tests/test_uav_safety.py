@@ -16,6 +16,7 @@ from torchrl_safe_marl.envs import ParticleEnv
 from torchrl_safe_marl.envs.actuators import ThrustActuator
 from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController
 from torchrl_safe_marl.envs.simulator import ParticleSimulator
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.safety import AnalyticConstraintModel, SafetyLayer
 from torchrl_safe_marl.training import builders
 
@@ -260,5 +261,5 @@ def test_app_fits_the_action_reading_learned_model_on_target_seeking_flights() -
 def test_scripted_pretraining_behaviour_outside_the_uav_names_the_scenario() -> None:
     cfg = compose_config(["env=navigation", "safety=learned", "safety.pretrain.behaviour=scripted"])
     env = builders.build_env(cfg, seed=0, num_envs=2)
-    with pytest.raises(builders.ConfigError, match="'navigation'"):
+    with pytest.raises(ConfigError, match="'navigation'"):
         builders.build_constraint_model(cfg, env, fit=True)

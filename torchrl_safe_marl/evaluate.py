@@ -39,13 +39,14 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.config_dir import compose_option
+from torchrl_safe_marl.envs.groups import base_env
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import scripted_controller
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.objectives import MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import CheckpointError, load_checkpoint
-from torchrl_safe_marl.training.config import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.metrics import (
     evaluation_rollout,
@@ -177,8 +178,8 @@ def save_gif(rollout: TensorDictBase, env: EnvBase, groups: Iterable[str], path:
     """Animation of the first world's first episode (needs imageio, ``pip install .[gif]``)."""
     import imageio.v2 as imageio
 
-    world = builders.base_env(env).simulator.world
-    scenario = builders.base_env(env).scenario
+    world = base_env(env).simulator.world
+    scenario = base_env(env).scenario
     done = rollout["next", "done"][0].squeeze(-1)
     length = int(done.nonzero()[0]) + 1
     agents = agent_positions(rollout, groups)[0, :length].numpy()  # [T, N, D]
@@ -326,7 +327,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         print(f"| {name} | " + " | ".join(cells) + " |")
 
     rollout = rollouts["checkpoint"]
-    base = builders.base_env(env)
+    base = base_env(env)
     radii = base.simulator.world.entities.size
     rewards = sum(rollout["next", group, "reward"].sum((-2, -1)) for group in groups)  # [B, T]
     positions = agent_positions(rollout, groups)

@@ -13,7 +13,10 @@ a name that must be in one of the code's registries (:func:`known`: ``critic.kin
 :func:`within`, :func:`at_least`). A field names its registry as ``"module:NAME"``, read
 when the check runs: the registry stays the only list of the allowed names, and this
 module imports nothing of the package (``torchrl_safe_marl.config_dir`` imports it to
-register the schemas before Hydra composes). The checks read the config's values, not
+register the schemas before Hydra composes). The names of the training app's own options
+(:data:`COLLECTORS`, :data:`LOGGERS`, :data:`STORAGES`, :data:`PRETRAIN_BEHAVIOURS`) are
+declared here, since ``training`` imports this module: the schema sits in the training
+layer and reads only the registries below it. The checks read the config's values, not
 its types, so they also hold for a config composed without these schemas (a user's
 own primary config, a checkpoint's ``config``).
 
@@ -47,6 +50,14 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 # ``algo.name``: the algorithm classes (their ``on_policy`` says which learn from their own batch)
 ALGORITHMS = "torchrl_safe_marl.algorithms:ALGORITHMS"
+# The names of the training app's own options (``training`` takes them: the collector, the
+# logger, the replay storage, the behaviour of the constraint model's pretraining). They sit
+# here, not in ``training``, because ``training`` imports this module (to validate a config):
+# a registry there would make the two import each other.
+COLLECTORS = ("sync", "multi_sync")
+LOGGERS = ("tensorboard", "csv", "none")
+STORAGES = ("memory", "memmap")
+PRETRAIN_BEHAVIOURS = ("random", "scripted")  # the actions of Dalal's step 1
 # critic constructor arguments that the builder passes from the env and the run
 CRITIC_PROVIDED = ("n_agent_inputs", "n_agent_actions", "n_agents", "group", "device")
 
@@ -143,7 +154,7 @@ class EnvConfig:
 class CollectorConfig:
     """``conf/collector/sync.yaml``."""
 
-    kind: str = known("torchrl_safe_marl.training.config:COLLECTORS")
+    kind: str = known("torchrl_safe_marl.schema:COLLECTORS")
     frames_per_batch: int = positive()
     total_frames: int = positive()
     init_random_frames: int = MISSING
@@ -192,7 +203,7 @@ class PretrainConfig:
     lr: float = MISSING
     action_input: bool = MISSING
     partner_observation: bool = MISSING
-    behaviour: str = known("torchrl_safe_marl.training.builders:PRETRAIN_BEHAVIOURS")
+    behaviour: str = known("torchrl_safe_marl.schema:PRETRAIN_BEHAVIOURS")
     random_fraction: float = MISSING
     action_noise: float = MISSING
     near_weight: float = MISSING
@@ -203,7 +214,7 @@ class PretrainConfig:
 class SafetyLayerConfig(SafetyConfig):
     """``conf/safety/layer.yaml`` (and ``learned.yaml``)."""
 
-    model: str = known("torchrl_safe_marl.training.builders:SAFETY_MODELS")
+    model: str = known("torchrl_safe_marl.safety:SAFETY_MODELS")
     solver: str = known("torchrl_safe_marl.safety.layer:SOLVERS")
     soft: bool = MISSING
     rho: float = MISSING
@@ -217,7 +228,7 @@ class SafetyLayerConfig(SafetyConfig):
 class LoggerConfig:
     """``conf/logger/*.yaml``."""
 
-    backend: str = known("torchrl_safe_marl.training.config:LOGGERS")
+    backend: str = known("torchrl_safe_marl.schema:LOGGERS")
 
 
 @dataclass
@@ -246,7 +257,7 @@ class OffPolicyAlgoConfig(AlgoConfig):
     """``conf/algo/maddpg.yaml`` and ``iddpg.yaml``."""
 
     tau: float = within(0, 1, low_open=True)
-    others_actions: str = known("torchrl_safe_marl.training.config:OTHERS_ACTIONS")
+    others_actions: str = known("torchrl_safe_marl.objectives.maddpg:OTHERS_ACTIONS")
     policy_reg_coef: float = MISSING
     critic_action: str = known("torchrl_safe_marl.algorithms.maddpg:CRITIC_ACTIONS")
     correction_penalty: float = at_least(0)
@@ -292,7 +303,7 @@ class ReinforceAlgoConfig(AlgoConfig):
 class BufferConfig:
     size: int = positive()
     batch_size: int = positive()
-    storage: str = known("torchrl_safe_marl.training.config:STORAGES")
+    storage: str = known("torchrl_safe_marl.schema:STORAGES")
     scratch_dir: str = MISSING
 
 

@@ -21,10 +21,10 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
+from torchrl_safe_marl.algorithms.update import gradient_step
+from torchrl_safe_marl.envs.groups import Agents, groups_of
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.objectives import TargetUpdates
-from torchrl_safe_marl.training.builders import Agents, groups_of
-from torchrl_safe_marl.training.config import ConfigError
-from torchrl_safe_marl.training.update import gradient_step
 
 
 class Algorithm(ABC):

@@ -25,7 +25,9 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.envs.groups import Agents, groups_of
 from torchrl_safe_marl.envs.scripted import GoToGoalController, scripted_controller
+from torchrl_safe_marl.errors import ConfigError, config_section
 from torchrl_safe_marl.modules import exploration_class, make_actor, make_critic, make_exploration
 from torchrl_safe_marl.modules.residual import RESIDUAL_STATE_KEYS, make_residual_actor
 from torchrl_safe_marl.objectives import (
@@ -34,8 +36,6 @@ from torchrl_safe_marl.objectives import (
     MultiGroupMADDPGLoss,
     TargetUpdates,
 )
-from torchrl_safe_marl.training.builders import Agents, groups_of
-from torchrl_safe_marl.training.config import ConfigError, config_section
 
 # ``algo.critic_action``: which action a stored transition holds when a safety layer acts
 CRITIC_ACTIONS = ("executed", "proposed")

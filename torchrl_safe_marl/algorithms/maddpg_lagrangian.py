@@ -21,14 +21,14 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
 from torchrl_safe_marl.algorithms.maddpg import MADDPG, fused_adam
+from torchrl_safe_marl.envs.groups import Agents
+from torchrl_safe_marl.errors import config_section
 from torchrl_safe_marl.objectives import (
     FusedSoftUpdate,
     LagrangeMultiplier,
     MADDPGLagrangianLoss,
     TargetUpdates,
 )
-from torchrl_safe_marl.training.builders import Agents
-from torchrl_safe_marl.training.config import config_section
 
 
 class MADDPGLagrangian(MADDPG):

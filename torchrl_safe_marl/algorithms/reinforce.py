@@ -30,8 +30,8 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TruncatedNormal, 
 from torchrl.objectives import ReinforceLoss, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.envs.groups import Agents
 from torchrl_safe_marl.modules import action_bounds_from_spec
-from torchrl_safe_marl.training.builders import Agents
 
 
 class Reinforce(Algorithm):

@@ -17,9 +17,10 @@ from torchrl.objectives.utils import (
     distance_loss,
 )
 
-__all__ = ["MADDPGLoss"]
+__all__ = ["OTHERS_ACTIONS", "MADDPGLoss"]
 
-_OTHERS_ACTIONS = ("batch", "policy")
+# ``others_actions`` (``algo.others_actions``): where the critic's other agents' actions come from
+OTHERS_ACTIONS = ("batch", "policy")
 _SUBSTITUTIONS = ("auto", "joint")
 
 
@@ -222,9 +223,9 @@ class MADDPGLoss(LossModule):
         reduction: str | None = None,
         use_prioritized_weights: str | bool = "auto",
     ) -> None:
-        if others_actions not in _OTHERS_ACTIONS:
+        if others_actions not in OTHERS_ACTIONS:
             raise ValueError(
-                f"others_actions must be one of {_OTHERS_ACTIONS}, got {others_actions!r}."
+                f"others_actions must be one of {OTHERS_ACTIONS}, got {others_actions!r}."
             )
         if substitution not in _SUBSTITUTIONS:
             raise ValueError(f"substitution must be one of {_SUBSTITUTIONS}, got {substitution!r}.")

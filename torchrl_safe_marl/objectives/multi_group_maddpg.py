@@ -35,7 +35,7 @@ class MultiGroupMADDPGLoss(LossModule):
             its critic reads every group's observation and action).
 
     The output holds ``loss_actor_<group>`` and ``loss_value_<group>`` for every
-    group (what :func:`~torchrl_safe_marl.training.update.gradient_step` sums), and
+    group (what :func:`~torchrl_safe_marl.algorithms.update.gradient_step` sums), and
     each group's ``pred_value_<group>`` and ``td_error_<group>``.
 
     Examples:

@@ -16,7 +16,12 @@ from torchrl_safe_marl.safety.projection import (
 )
 from torchrl_safe_marl.safety.qp import solve_box_qp
 
+# ``safety.model``: the env's constraint jacobian (AnalyticConstraintModel) or Dalal et al.'s
+# g(o; w_k) (LearnedConstraintModel)
+SAFETY_MODELS = ("analytic", "learned")
+
 __all__ = [
+    "SAFETY_MODELS",
     "SOLVERS",
     "AnalyticConstraintModel",
     "ConstraintModelConfig",

@@ -9,7 +9,6 @@ shares: the env (``cfg.env``), the constraint model and safety layer
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -22,12 +21,19 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
 
-from torchrl_safe_marl.envs import ParticleEnv, make_env
+from torchrl_safe_marl.envs import make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
+from torchrl_safe_marl.envs.groups import agents_of, base_env, groups_of
 from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController
-from torchrl_safe_marl.safety import AnalyticConstraintModel, LearnedConstraintModel, SafetyLayer
+from torchrl_safe_marl.errors import ConfigError, config_section
+from torchrl_safe_marl.safety import (
+    SAFETY_MODELS,
+    AnalyticConstraintModel,
+    LearnedConstraintModel,
+    SafetyLayer,
+)
 from torchrl_safe_marl.safety.pretrain import FitReport, fit_constraint_model
-from torchrl_safe_marl.training.config import ConfigError, config_section
+from torchrl_safe_marl.schema import PRETRAIN_BEHAVIOURS
 from torchrl_safe_marl.training.replay import build_storage, frame_bytes
 
 # Per-episode sums kept by EpisodeSum for logging, under the group: (source, total).
@@ -37,23 +43,6 @@ EPISODE_SUMS = {
     ("info", "collisions"): "episode_collisions",
     ("info", "distance"): "episode_distance",
 }
-
-
-@dataclass
-class Agents:
-    """What the networks and the metrics need to know of the env's group of agents."""
-
-    group: str
-    n_agents: int
-    observation_dim: int
-    action_dim: int
-    has_position: bool
-    teams: dict[str, slice]  # the scenario's teams in the group where it holds several, else {}
-
-
-def base_env(env: EnvBase) -> ParticleEnv:
-    """The :class:`ParticleEnv` under a stack of transforms."""
-    return env.base_env if isinstance(env, TransformedEnv) else env
 
 
 def build_env(
@@ -90,40 +79,6 @@ def build_env(
             EpisodeSum(in_keys=sources, out_keys=totals, reset_keys=["_reset"] * len(sources)),
         ),
     )
-
-
-def groups_of(env: EnvBase) -> dict[str, Agents]:
-    """Every agent group of ``env`` and its sizes, in the env's group order."""
-    base = base_env(env)
-    groups = {}
-    for group in base.group_map:
-        observation = env.observation_spec[group, "observation"]
-        action = env.full_action_spec[group, "action"]
-        teams = base.teams_of(group)
-        groups[group] = Agents(
-            group=group,
-            n_agents=observation.shape[-2],
-            observation_dim=observation.shape[-1],
-            action_dim=action.shape[-1],
-            has_position=(group, "position") in env.observation_spec.keys(True),
-            teams=teams if len(teams) > 1 else {},
-        )
-    return groups
-
-
-def agents_of(env: EnvBase) -> Agents:
-    """The single agent group of ``env`` and its sizes, for what needs one group."""
-    groups = groups_of(env)
-    if len(groups) != 1:
-        raise ValueError(
-            f"this needs one group of agents, the env has {list(groups)}; set "
-            "env.group_map=all_in_one where the groups' sizes agree"
-        )
-    return next(iter(groups.values()))
-
-
-SAFETY_MODELS = ("analytic", "learned")
-PRETRAIN_BEHAVIOURS = ("random", "scripted")  # the actions of Dalal's step 1
 
 
 def build_constraint_model(

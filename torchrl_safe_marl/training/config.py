@@ -1,44 +1,19 @@
 """Early checks of a composed training config, each error naming the bad key.
 
 A group's own values are typed and checked by its schema (:mod:`torchrl_safe_marl.schema`);
-:func:`validate` adds the checks of values that must agree across groups. The tuples
-below are the registries of the names the training code takes (the schema points to
-them); the others live with their code (``algo.name``: ``algorithms.ALGORITHMS``,
-``env.scenario``: ``envs.SCENARIOS``, ``critic.kind``: ``modules.CRITIC_KINDS``, ...).
+:func:`validate` adds the checks of values that must agree across groups. The registries of
+the names the schema checks live with their code (``algo.name``: ``algorithms.ALGORITHMS``,
+``env.scenario``: ``envs.SCENARIOS``, ``critic.kind``: ``modules.CRITIC_KINDS``, ...);
+those of the training app's own options (``collector.kind``, ``logger.backend``,
+``buffer.storage``, ``safety.pretrain.behaviour``) in :mod:`torchrl_safe_marl.schema`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 from omegaconf import DictConfig
 
 from torchrl_safe_marl import schema
-
-OTHERS_ACTIONS = ("batch", "policy")
-LOGGERS = ("tensorboard", "csv", "none")
-COLLECTORS = ("sync", "multi_sync")
-STORAGES = ("memory", "memmap")
-
-
-class ConfigError(ValueError):
-    """A config value that cannot be used; the message names the key."""
-
-
-@contextmanager
-def config_section(section: str) -> Iterator[None]:
-    """Re-raise what a constructor rejects in ``cfg.<section>`` as a :class:`ConfigError`.
-
-    The checks of each value live with the class that takes it (``theta`` of the OU
-    noise, ``solver`` of the safety layer); this names the config group they came from.
-    """
-    try:
-        yield
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as error:
-        raise ConfigError(f"{section}: {error}") from error
+from torchrl_safe_marl.errors import ConfigError
 
 
 def validate(cfg: DictConfig) -> None:

@@ -26,7 +26,7 @@ continues from a checkpoint, ``resume=auto`` from the run directory's newest one
 starts afresh when there is none). SIGINT and SIGTERM (and, under submitit, its
 preemption signal) end the round, write a checkpoint and raise :class:`Interrupted`.
 A run whose sizes do not fit in memory fails in one line naming them
-(:class:`~torchrl_safe_marl.training.config.ConfigError`), as does a run directory
+(:class:`~torchrl_safe_marl.errors.ConfigError`), as does a run directory
 that cannot be written.
 """
 
@@ -45,6 +45,7 @@ from torchrl.collectors import BaseCollector
 from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_safe_marl.algorithms import ALGORITHMS, Algorithm
+from torchrl_safe_marl.envs.groups import base_env, groups_of
 from torchrl_safe_marl.safety.pretrain import FitReport
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import (
@@ -148,11 +149,11 @@ class Experiment:
             clear_stale_memmap(Path(cfg.buffer.scratch_dir))
         if training and not algorithm_class.on_policy:
             # sized before anything else is built: a buffer.size that cannot fit fails here
-            keys = algorithm_class.replay_keys(builders.groups_of(self.env))
+            keys = algorithm_class.replay_keys(groups_of(self.env))
             self.buffer = builders.build_replay_buffer(cfg, self.env, keys)
         self.fit: FitReport | None = None
         safety = None
-        if cfg.safety.enabled and len(builders.groups_of(self.env)) > 1:
+        if cfg.safety.enabled and len(groups_of(self.env)) > 1:
             safety = builders.build_group_layers(cfg, self.env)
         elif cfg.safety.enabled:
             with allocation_errors("building the constraint model (safety.pretrain.*)"):
@@ -266,10 +267,10 @@ class Experiment:
         replay buffer under ``"buffer"`` (TorchRL's ``state_dict``: its storage and
         write cursor).
         """
-        envs = {"eval": builders.base_env(self.eval_env).simulator.get_state()}
+        envs = {"eval": base_env(self.eval_env).simulator.get_state()}
         run: dict[str, Any] = {"rng": rng_state()}
         if self._collector is not None and self.cfg.collector.kind == "sync":
-            envs["train"] = builders.base_env(self.env).simulator.get_state()
+            envs["train"] = base_env(self.env).simulator.get_state()
             carrier = getattr(self._collector, "_carrier", None)  # TorchRL's current step
             if carrier is not None:
                 run["carrier"] = carrier.to_dict()
@@ -334,9 +335,9 @@ class Experiment:
         """The random-number states, envs and collector step of a checkpoint's ``"run"``."""
         envs = to_numpy(run.get("envs", {}))
         if "eval" in envs:
-            builders.base_env(self.eval_env).simulator.set_state(envs["eval"])
+            base_env(self.eval_env).simulator.set_state(envs["eval"])
         if "train" in envs and self.cfg.collector.kind == "sync":
-            builders.base_env(self.env).simulator.set_state(envs["train"])
+            base_env(self.env).simulator.set_state(envs["train"])
             carrier = getattr(self._collector, "_carrier", None)
             if carrier is not None and "carrier" in run:
                 saved = TensorDict(

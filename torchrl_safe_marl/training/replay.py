@@ -28,7 +28,8 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 from torchrl.envs import EnvBase
 
-from torchrl_safe_marl.training.config import STORAGES, ConfigError
+from torchrl_safe_marl.errors import ConfigError
+from torchrl_safe_marl.schema import STORAGES
 
 __all__ = [
     "STORAGES",
@@ -161,7 +162,7 @@ def check_storage_size(
         >>> check_storage_size(10**12, 500)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_safe_marl.training.config.ConfigError: buffer.size=1000000000000 needs 500,000.0 GB of memory...
+        torchrl_safe_marl.errors.ConfigError: buffer.size=1000000000000 needs 500,000.0 GB of memory...
     """
     if storage not in STORAGES:
         raise ConfigError(f"buffer.storage={storage!r} is unknown; known: {list(STORAGES)}")
