@@ -20,16 +20,13 @@ from app_config import CONF, TINY_RUN, compose_config, steps_of
 
 from torchrl_safe_marl import evaluate, report
 from torchrl_safe_marl import train as train_app
+from torchrl_safe_marl.data_files import CheckpointError
 from torchrl_safe_marl.envs import ParticleEnv
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.safety import LearnedConstraintModel
 from torchrl_safe_marl.train import train
 from torchrl_safe_marl.training import builders, checkpoint
-from torchrl_safe_marl.training.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
-)
-from torchrl_safe_marl.training.config import ConfigError
+from torchrl_safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_safe_marl.training.experiment import Callback, Experiment
 from torchrl_safe_marl.training.interruption import Interrupted, StopSignals
 from torchrl_safe_marl.training.progress import ProgressBar

@@ -39,6 +39,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.config_dir import compose_option
+from torchrl_safe_marl.data_files import CheckpointError
 from torchrl_safe_marl.envs.groups import base_env
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import scripted_controller
@@ -46,7 +47,7 @@ from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.objectives import MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
-from torchrl_safe_marl.training.checkpoint import CheckpointError, load_checkpoint
+from torchrl_safe_marl.training.checkpoint import load_checkpoint
 from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.metrics import (
     evaluation_rollout,

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from torchrl_safe_marl.config_dir import CONFIG_PATH
 from torchrl_safe_marl.data_files import CheckpointError
-from torchrl_safe_marl.training.config import ConfigError
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.training.experiment import Experiment
 from torchrl_safe_marl.training.interruption import Interrupted
 from torchrl_safe_marl.training.run_files import finished_run

@@ -37,7 +37,6 @@ import torch
 
 from torchrl_safe_marl.data_files import (
     CheckpointError,
-    MissingCheckpoint,
     check_data,
     read_data,
     replace_atomically,
@@ -45,12 +44,8 @@ from torchrl_safe_marl.data_files import (
 )
 
 __all__ = [
-    "CheckpointError",
-    "MissingCheckpoint",
-    "check_data",
     "load_checkpoint",
     "newest_checkpoint",
-    "read_data",
     "resolve_checkpoint",
     "rng_state",
     "save_checkpoint",

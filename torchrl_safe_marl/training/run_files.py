@@ -15,8 +15,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.training.checkpoint import CHECKPOINT_PATTERN, newest_checkpoint
-from torchrl_safe_marl.training.config import ConfigError
 
 # the messages of allocations that failed (torch's CPU and CUDA allocators, mmap)
 ALLOCATION_FAILURES = ("can't allocate memory", "out of memory", "cannot allocate memory")
