@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): requirements/lock.txt setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c requirements/lock.txt -e ".[test,sweep,gif,orca]"
+	$(PY) -m pip install --quiet -c requirements/lock.txt -e ".[test,sweep,gif,orca,pyflyt]"
 	touch $(STAMP)
 
 setup: $(STAMP)
