@@ -31,7 +31,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 
 bench: $(STAMP)
-	$(PY) benchmarks/env_throughput.py
+	$(PY) -m benchmarks.env_throughput
 
 clean:
 	rm -rf $(VENV) outputs multirun

@@ -14,7 +14,7 @@ so that a burst of load falls on all of them:
 
 Targets: at N = 1,024 both at least 1/2 of N = 8's (a flat cost per agent-step).
 
-    python benchmarks/agent_scaling.py --per-agent-step [--agents 8,64,256,1024]
+    python -m benchmarks.agent_scaling --per-agent-step [--agents 8,64,256,1024]
         [--density 0.5] [--seconds 1] [--repeats 7]
 
 Every N runs the same settings: cooperative navigation with local observations (the
@@ -38,7 +38,7 @@ gives the medians over repeats, so that load on a shared machine falls on all of
 alike. Target: at N = 50, training frames/s at least 3/50 of the N = 3 figure (an
 agent-step costs no more at N = 50 than at N = 3).
 
-    python benchmarks/agent_scaling.py [--agents 3,5,10,25,50] [--seconds 30]
+    python -m benchmarks.agent_scaling [--agents 3,5,10,25,50] [--seconds 30]
         [--repeats 2] [--buffer-size 100000] [--device cpu] [--override ...]
 
 ``--device cuda`` puts the networks and the update on the GPU (the numpy env stays on
@@ -59,13 +59,12 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import interleaved_rates, markdown_table  # noqa: E402
-from train_throughput import BudgetedRun, build_ours  # noqa: E402
+from benchmarks.timing import interleaved_rates, markdown_table
+from benchmarks.train_throughput import BudgetedRun, build_ours
+from torchrl_safe_marl.envs.groups import base_env
+from torchrl_safe_marl.training import builders
 
-from torchrl_safe_marl.envs.groups import base_env  # noqa: E402
-from torchrl_safe_marl.training import builders  # noqa: E402
-
+ROOT = Path(__file__).resolve().parents[1]  # where ``benchmarks`` imports from
 TARGET_SHARE = 3 / 50  # N=50's frames/s against N=3's: flat cost per agent-step
 PER_AGENT_STEP_SHARE = 1 / 2  # N=1,024's agent-steps/s against N=8's, env and layer
 AGENT_STEPS_PER_CALL = 512  # worlds × agents of one timed call at N ≤ 512
@@ -139,7 +138,8 @@ def measure_one(n_agents: int, args: argparse.Namespace) -> dict[str, float]:
 def measure_in_subprocess(n_agents: int, argv: list[str]) -> dict[str, float]:
     """:func:`measure_one` in a fresh process (its own peak memory), read from its JSON."""
     out = subprocess.run(
-        [sys.executable, __file__, *argv, "--one", str(n_agents)],
+        [sys.executable, "-m", "benchmarks.agent_scaling", *argv, "--one", str(n_agents)],
+        cwd=ROOT,
         capture_output=True,
         text=True,
         check=False,
@@ -203,7 +203,7 @@ def per_agent_step_table(args: argparse.Namespace) -> None:
         )
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", default="3,5,10,25,50", help="comma-separated N")
     parser.add_argument("--seconds", type=float, default=30.0, help="training seconds per N")
@@ -227,12 +227,11 @@ def main() -> None:
             args.seconds = 1.0
         if args.repeats == parser.get_default("repeats"):
             args.repeats = 7
-        per_agent_step_table(args)
-        return
-    if args.one is not None:
-        print(json.dumps(measure_one(args.one, args)))
-        return
+    return args
 
+
+def training_table(args: argparse.Namespace) -> None:
+    """Training and env-alone rates per N, each N in a fresh process, medians of repeats."""
     counts = [int(n) for n in args.agents.split(",")]
     forwarded = [
         f"--seconds={args.seconds}",
@@ -286,6 +285,16 @@ def main() -> None:
             f"\n{verdict}  N=50 training frames/s ≥ 3/50 of N=3's: {share:.3f} of it "
             f"(target ≥ {TARGET_SHARE:.3f})"
         )
+
+
+def main() -> None:
+    args = parse_args()
+    if args.per_agent_step:
+        per_agent_step_table(args)
+    elif args.one is not None:
+        print(json.dumps(measure_one(args.one, args)))
+    else:
+        training_table(args)
 
 
 if __name__ == "__main__":

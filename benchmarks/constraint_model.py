@@ -30,7 +30,7 @@ seconds, and the R² of the change of the nearest UAV's constraint on the plain 
 own transitions, over all of them and over those the step can make unsafe
 (:func:`~torchrl_safe_marl.safety.pretrain.evaluate_constraint_model`).
 
-    python benchmarks/constraint_model.py [--part random|uav|all] [--envs navigation,obstacles]
+    python -m benchmarks.constraint_model [--part random|uav|all] [--envs navigation,obstacles]
         [--worlds 200] [--seed 1] [--uav-agents 5,10] [--uav-worlds 64]
         [--uav-transitions 500000] [--ablations] [--override key=value ...]
 """
@@ -38,35 +38,31 @@ own transitions, over all of them and over those the step can make unsafe
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import TransformedEnv
 
-sys.path.insert(0, str(Path(__file__).parent))
-from safety_cost import compose_config  # noqa: E402
-from timing import markdown_table  # noqa: E402
-
-from torchrl_safe_marl.envs import ParticleEnv, make_env  # noqa: E402
-from torchrl_safe_marl.envs.groups import agents_of  # noqa: E402
-from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController  # noqa: E402
-from torchrl_safe_marl.safety import (  # noqa: E402
+from benchmarks.safety_cost import compose_config
+from benchmarks.timing import markdown_table
+from torchrl_safe_marl.envs import ParticleEnv, make_env
+from torchrl_safe_marl.envs.groups import agents_of
+from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController
+from torchrl_safe_marl.safety import (
     AnalyticConstraintModel,
     FitReport,
     SafetyLayer,
     SafetyTransform,
 )
-from torchrl_safe_marl.safety.pretrain import (  # noqa: E402
+from torchrl_safe_marl.safety.pretrain import (
     collect_transitions,
     evaluate_constraint_model,
     fit_constraint_model,
 )
-from torchrl_safe_marl.training import builders  # noqa: E402
+from torchrl_safe_marl.training import builders
 
 # The layer of the UAV benchmark; ``iterations`` is set per row.
 UAV_LAYER = {"solver": "qp", "soft": True, "rho": 100.0, "margin": 0.05}

@@ -26,9 +26,9 @@ a fixed minibatch of ``--batch-size`` transitions of random-action episodes of t
 env (wall and CPU time, median of ``--repeats`` updates after one warm-up), with
 the number of neighbour searches (``KNNCritic.neighbours`` calls) in one update.
 
-    python benchmarks/critic_scaling.py [--seconds 0.5] [--repeats 3] [--batch-size 1024]
+    python -m benchmarks.critic_scaling [--seconds 0.5] [--repeats 3] [--batch-size 1024]
         [--fixed-obs 18] [--max-centralized-agents 50]
-    python benchmarks/critic_scaling.py --update [--n-agents 50] [--k 3] [--repeats 3]
+    python -m benchmarks.critic_scaling --update [--n-agents 50] [--k 3] [--repeats 3]
         [--batch-size 1024] [--override algo.others_actions=policy ...]
 """
 
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,13 +47,11 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import interleaved_rates, markdown_table  # noqa: E402
-
-from torchrl_safe_marl.algorithms import ALGORITHMS  # noqa: E402
-from torchrl_safe_marl.envs import ParticleEnv  # noqa: E402
-from torchrl_safe_marl.modules import KNNCritic, make_critic  # noqa: E402
-from torchrl_safe_marl.training import builders  # noqa: E402
+from benchmarks.timing import interleaved_rates, markdown_table
+from torchrl_safe_marl.algorithms import ALGORITHMS
+from torchrl_safe_marl.envs import ParticleEnv
+from torchrl_safe_marl.modules import KNNCritic, make_critic
+from torchrl_safe_marl.training import builders
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -190,7 +187,7 @@ def update_main(args: argparse.Namespace) -> None:
     )
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per cell (median)")
@@ -210,13 +207,11 @@ def main() -> None:
     parser.add_argument(
         "--override", nargs="*", default=[], help="further config overrides of --update"
     )
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    if args.update:
-        update_main(args)
-        return
+    return parser.parse_args()
 
+
+def critic_cells(args: argparse.Namespace) -> list[Cell]:
+    """Per N, both observation sizes: the centralized critic (up to its limit) and KNN."""
     cells = []
     for n_agents in AGENT_COUNTS:
         observation_dim, action_dim = navigation_sizes(n_agents)
@@ -225,39 +220,62 @@ def main() -> None:
                 cells.append(Cell(observation, n_agents, size, action_dim, "centralized", None))
             k = min(MAX_K, n_agents - 1)
             cells.append(Cell(observation, n_agents, size, action_dim, "knn", k))
+    return cells
 
+
+def critic_row(
+    cell: Cell, cells: list[Cell], rates: dict[str, float], params: dict[Cell, int]
+) -> tuple[object, ...]:
+    """One table row; a KNN cell's speed-up is against the centralized critic of its N."""
+    centralized = next(
+        (
+            c
+            for c in cells
+            if c.kind == "centralized"
+            and (c.observation, c.n_agents) == (cell.observation, cell.n_agents)
+        ),
+        None,
+    )
+    speedup = (
+        f"{rates[cell.label] / rates[centralized.label]:.1f}×"
+        if cell.kind == "knn" and centralized is not None
+        else ""
+    )
+    return (
+        cell.observation,
+        cell.n_agents,
+        cell.observation_dim,
+        cell.kind,
+        "" if cell.k is None else cell.k,
+        f"{params[cell]:,}",
+        1000.0 / rates[cell.label],
+        speedup,
+    )
+
+
+def print_parameter_verdict(cells: list[Cell], params: dict[Cell, int], fixed_obs: int) -> None:
+    """PASS when KNN's parameter count does not grow with N at a fixed observation size."""
+    flat = [c for c in cells if c.observation == "fixed" and c.kind == "knn" and c.k == MAX_K]
+    counts = {c.n_agents: params[c] for c in flat}
+    ok = len(set(counts.values())) == 1
+    listing = ", ".join(f"N={n}: {count:,}" for n, count in counts.items())
+    print(
+        f"\n{'PASS' if ok else 'MISS'}  KNN (K={MAX_K}) parameter count flat in N at fixed "
+        f"O={fixed_obs}: {listing}"
+    )
+    if any(c.n_agents <= MAX_K for c in cells):
+        print(f"      (N ≤ {MAX_K} has fewer than {MAX_K} other agents: K = N − 1 there)")
+
+
+def forward_backward_table(args: argparse.Namespace) -> None:
+    """The forward + backward time of each critic, interleaved, and the parameter verdict."""
+    cells = critic_cells(args)
     critics = {cell: build(cell) for cell in cells}
     params = {cell: sum(p.numel() for p in critic.parameters()) for cell, critic in critics.items()}
     steps = {cell.label: forward_backward(critics[cell], cell, args.batch_size) for cell in cells}
     wall, cpu = time.perf_counter(), time.process_time()
     rates = interleaved_rates(steps, args.seconds, args.repeats)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-
-    def row(cell: Cell) -> tuple[object, ...]:
-        centralized = next(
-            (
-                c
-                for c in cells
-                if c.kind == "centralized"
-                and (c.observation, c.n_agents) == (cell.observation, cell.n_agents)
-            ),
-            None,
-        )
-        speedup = (
-            f"{rates[cell.label] / rates[centralized.label]:.1f}×"
-            if cell.kind == "knn" and centralized is not None
-            else ""
-        )
-        return (
-            cell.observation,
-            cell.n_agents,
-            cell.observation_dim,
-            cell.kind,
-            "" if cell.k is None else cell.k,
-            f"{params[cell]:,}",
-            1000.0 / rates[cell.label],
-            speedup,
-        )
 
     order = sorted(cells, key=lambda c: (c.observation != "navigation", c.kind, c.n_agents))
     print(
@@ -278,20 +296,20 @@ def main() -> None:
                 "fwd+bwd ms (median)",
                 "KNN speed-up vs centralized",
             ),
-            [row(cell) for cell in order],
+            [critic_row(cell, cells, rates, params) for cell in order],
         )
     )
+    print_parameter_verdict(cells, params, args.fixed_obs)
 
-    flat = [c for c in cells if c.observation == "fixed" and c.kind == "knn" and c.k == MAX_K]
-    counts = {c.n_agents: params[c] for c in flat}
-    ok = len(set(counts.values())) == 1
-    listing = ", ".join(f"N={n}: {count:,}" for n, count in counts.items())
-    print(
-        f"\n{'PASS' if ok else 'MISS'}  KNN (K={MAX_K}) parameter count flat in N at fixed "
-        f"O={args.fixed_obs}: {listing}"
-    )
-    if any(c.n_agents <= MAX_K for c in cells):
-        print(f"      (N ≤ {MAX_K} has fewer than {MAX_K} other agents: K = N − 1 there)")
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    if args.update:
+        update_main(args)
+    else:
+        forward_backward_table(args)
 
 
 if __name__ == "__main__":

@@ -26,8 +26,8 @@ processes on a shared machine take does not count; ``--clock wall`` for wall-clo
 time). Targets, on the env without constraints: env/physics at most 2.5× at ``N=3``
 and 1.5× at ``N=50``.
 
-    python benchmarks/env_throughput.py [--seconds 1.0] [--repeats 3]
-    python benchmarks/env_throughput.py --overhead [--seconds 0.3] [--repeats 7] [--clock cpu]
+    python -m benchmarks.env_throughput [--seconds 1.0] [--repeats 3]
+    python -m benchmarks.env_throughput --overhead [--seconds 0.3] [--repeats 7] [--clock cpu]
 """
 
 from __future__ import annotations
@@ -45,15 +45,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tensordict import TensorDict, TensorDictBase  # noqa: E402
-from timing import interleaved_rates, markdown_table, rate  # noqa: E402
-from torchrl.envs import EnvBase  # noqa: E402
+from benchmarks.timing import interleaved_rates, markdown_table, rate
+from torchrl_safe_marl.envs import ParticleEnv, parallel_env
+from torchrl_safe_marl.envs.simulator import ParticleSimulator
 
-from torchrl_safe_marl.envs import ParticleEnv, parallel_env  # noqa: E402
-from torchrl_safe_marl.envs.simulator import ParticleSimulator  # noqa: E402
-
+ROOT = Path(__file__).resolve().parents[1]  # where ``benchmarks`` imports from
 BATCH_SIZES = (1, 16, 256, 1024)
 AGENT_COUNTS = (3, 10, 50)
 
@@ -138,10 +137,11 @@ def peak_memory_child(num_envs: int, n_agents: int, steps: int) -> None:
 
 def peak_memory(num_envs: int, n_agents: int) -> dict[str, float]:
     code = (
-        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
-        f"import env_throughput; env_throughput.peak_memory_child({num_envs}, {n_agents}, 30)"
+        "from benchmarks import env_throughput; "
+        f"env_throughput.peak_memory_child({num_envs}, {n_agents}, 30)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    command = [sys.executable, "-c", code]
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -302,7 +302,7 @@ def overhead(seconds: float, repeats: int, clock_name: str) -> None:
     )
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="length of one timed run")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per cell (median)")
@@ -318,30 +318,28 @@ def main() -> None:
         default="cpu",
         help="--overhead's clock: this process's CPU time (robust to other load) or wall time",
     )
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    np.random.seed(0)
-    if args.overhead:
-        overhead(args.seconds, args.repeats, args.clock)
-        return
+    return parser.parse_args()
 
+
+def throughput_rows(
+    seconds: float, repeats: int, mpe2_max_agents: int
+) -> tuple[list[tuple[str, int, int, float]], dict[int, float]]:
+    """(env, B, N, env-steps/s) per env and size, and mpe2's parallel API rate per N."""
     rows, reference = [], {}
     for n_agents in AGENT_COUNTS:
-        if n_agents <= args.mpe2_max_agents:
-            reference[n_agents] = pettingzoo_parallel(
-                mpe2_env(n_agents), args.seconds, args.repeats
-            )
+        if n_agents <= mpe2_max_agents:
+            reference[n_agents] = pettingzoo_parallel(mpe2_env(n_agents), seconds, repeats)
             rows.append(("mpe2 parallel API", 1, n_agents, reference[n_agents]))
             rows.append(
                 (
                     "mpe2 via TorchRL PettingZooWrapper",
                     1,
                     n_agents,
-                    mpe2_torchrl(n_agents, args.seconds, args.repeats),
+                    mpe2_torchrl(n_agents, seconds, repeats),
                 )
             )
         ours_pz = pettingzoo_parallel(
-            parallel_env("navigation", n_agents=n_agents), args.seconds, args.repeats
+            parallel_env("navigation", n_agents=n_agents), seconds, repeats
         )
         rows.append(("ours, PettingZoo adapter", 1, n_agents, ours_pz))
         for num_envs in BATCH_SIZES:
@@ -350,38 +348,37 @@ def main() -> None:
                     "ours, TorchRL ParticleEnv",
                     num_envs,
                     n_agents,
-                    ours_torchrl(num_envs, n_agents, args.seconds, args.repeats),
+                    ours_torchrl(num_envs, n_agents, seconds, repeats),
                 )
             )
+    return rows, reference
 
+
+def throughput_table(rows: list[tuple[str, int, int, float]], reference: dict[int, float]) -> str:
+    """The rows with agent-steps/s and each row's ratio to mpe2's parallel API at its N."""
     table = []
     for name, num_envs, n_agents, env_steps in rows:
         ratio = env_steps / reference[n_agents] if n_agents in reference else float("nan")
         table.append((name, num_envs, n_agents, env_steps, env_steps * n_agents, f"{ratio:.2f}×"))
-    print(
-        markdown_table(("env", "B", "N", "env-steps/s", "agent-steps/s", "vs mpe2 parallel"), table)
+    return markdown_table(
+        ("env", "B", "N", "env-steps/s", "agent-steps/s", "vs mpe2 parallel"), table
     )
 
-    memory = peak_memory(1024, 50)
-    print(
-        f"\npeak RSS at B=1024, N=50: {memory['peak_mib']:.0f} MiB "
-        f"(growth over the process after imports: {memory['growth_mib']:.0f} MiB)"
-    )
 
+def print_throughput_checks(seconds: float, peak_mib: float) -> None:
+    """PASS/MISS on the interleaved ratios against mpe2 and on the peak memory."""
     checks = [
         (
             "B=256, N=3 ≥ 100× mpe2 parallel API (interleaved, median of 5 rounds)",
-            interleaved_ratio(lambda: ours_torchrl(256, 3, args.seconds, 1), 3, args.seconds),
+            interleaved_ratio(lambda: ours_torchrl(256, 3, seconds, 1), 3, seconds),
             100.0,
         ),
         (
             "PettingZoo adapter at B=1, N=3 ≥ 1× mpe2 (interleaved, median of 5 rounds)",
             interleaved_ratio(
-                lambda: pettingzoo_parallel(
-                    parallel_env("navigation", n_agents=3), args.seconds, 1
-                ),
+                lambda: pettingzoo_parallel(parallel_env("navigation", n_agents=3), seconds, 1),
                 3,
-                args.seconds,
+                seconds,
             ),
             1.0,
         ),
@@ -390,8 +387,26 @@ def main() -> None:
     for label, ratio, target in checks:
         print(f"{'PASS' if ratio >= target else 'MISS'}  {label}: {ratio:.1f}×")
     print(
-        f"{'PASS' if memory['peak_mib'] < 1024 else 'MISS'}  peak memory at B=1024, N=50 < 1 GiB: {memory['peak_mib']:.0f} MiB"
+        f"{'PASS' if peak_mib < 1024 else 'MISS'}  peak memory at B=1024, N=50 < 1 GiB: "
+        f"{peak_mib:.0f} MiB"
     )
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(1)
+    np.random.seed(0)
+    if args.overhead:
+        overhead(args.seconds, args.repeats, args.clock)
+        return
+    rows, reference = throughput_rows(args.seconds, args.repeats, args.mpe2_max_agents)
+    print(throughput_table(rows, reference))
+    memory = peak_memory(1024, 50)
+    print(
+        f"\npeak RSS at B=1024, N=50: {memory['peak_mib']:.0f} MiB "
+        f"(growth over the process after imports: {memory['growth_mib']:.0f} MiB)"
+    )
+    print_throughput_checks(args.seconds, memory["peak_mib"])
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ and prints the final deterministic evaluation reward (mean ± std over seeds)
 beside the random policy and the scripted reference controller measured on the
 same evaluation worlds, and saves the learning curves (mean with a ±1 std band).
 
-    python benchmarks/learning.py [--seeds 0,1,2] [--jobs 1] [--extra "collector.total_frames=…"]
+    python -m benchmarks.learning [--seeds 0,1,2] [--jobs 1] [--extra "collector.total_frames=…"]
         [--reuse | --no-train] [--read-at FRAMES]
 
 ``--read-at FRAMES`` reads each run's periodic evaluation at ``FRAMES`` instead of its
@@ -21,7 +21,6 @@ about −75.5, to the scripted controller, about −20.4), mean over 3 seeds.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +28,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-sys.path.insert(0, str(Path(__file__).parent))
-from sweeps import (  # noqa: E402
+from benchmarks.sweeps import (
     ROOT,
     add_sweep_arguments,
     evaluated_runs,
@@ -39,11 +37,10 @@ from sweeps import (  # noqa: E402
     run_sweep,
     training_minutes,
 )
-
-from torchrl_safe_marl.envs.scripted import NavigationController  # noqa: E402
-from torchrl_safe_marl.report import Run, save_curves, summary_table  # noqa: E402
-from torchrl_safe_marl.training import builders  # noqa: E402
-from torchrl_safe_marl.training.metrics import evaluate  # noqa: E402
+from torchrl_safe_marl.envs.scripted import NavigationController
+from torchrl_safe_marl.report import Run, save_curves, summary_table
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.metrics import evaluate
 
 SETTINGS = {
     "MADDPG (centralized critic)": [],

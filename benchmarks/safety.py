@@ -28,7 +28,7 @@ evaluation reward at most 10 % below MADDPG's (a higher reward passes too). A pl
 the cumulative collisions during training (mean with a ±1 std band over seeds) is
 saved per env as ``cumulative_collisions_<env>.png`` under ``--out``.
 
-    python benchmarks/safety.py [--part scripted|training|all] [--frames 700000]
+    python -m benchmarks.safety [--part scripted|training|all] [--frames 700000]
         [--seeds 0,1,2] [--jobs 1] [--out benchmarks/results/safety] [--reuse DIR]
         [--envs navigation,obstacles,uav] [--settings MADDPG,Safe-MADDPG] [--extra "..."]
         [--scripted-worlds 64]
@@ -48,16 +48,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from scripted_layer import analytic_layer, scripted_table  # noqa: E402
-from sweeps import (  # noqa: E402
+from benchmarks.scripted_layer import analytic_layer, scripted_table
+from benchmarks.sweeps import (
     ROOT,
     add_sweep_arguments,
     evaluated_runs,
@@ -67,10 +65,9 @@ from sweeps import (  # noqa: E402
     run_sweep,
     training_minutes,
 )
-
-from torchrl_safe_marl import evaluate  # noqa: E402
-from torchrl_safe_marl.report import Run  # noqa: E402
-from torchrl_safe_marl.training.plots import plot_learning_curves  # noqa: E402
+from torchrl_safe_marl import evaluate
+from torchrl_safe_marl.report import Run
+from torchrl_safe_marl.training.plots import plot_learning_curves
 
 ENVS = {
     "navigation": ["env=navigation", "env.n_agents=3", "env.spawn_apart=true"],
@@ -288,7 +285,8 @@ def scripted_part(worlds: int) -> None:
     print()
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The options, with ``--envs`` and ``--settings`` split into checked lists."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_sweep_arguments(parser)
     parser.add_argument(
@@ -328,22 +326,23 @@ def main() -> None:
         "process into the same --out; the tables need both, read back with --reuse)",
     )
     args = parser.parse_args()
-    if args.part in ("scripted", "all"):
-        scripted_part(args.scripted_worlds)
+    args.envs, args.settings = args.envs.split(","), args.settings.split(",")
     if args.part == "scripted":
-        return
-    envs = args.envs.split(",")
-    unknown = [env for env in envs if env not in ENVS]
+        return args
+    unknown = [env for env in args.envs if env not in ENVS]
     if unknown:
         parser.error(f"--envs: unknown env(s) {unknown}; choose from {list(ENVS)}")
-    settings = args.settings.split(",")
-    unknown = [setting for setting in settings if setting not in SETTINGS]
+    unknown = [setting for setting in args.settings if setting not in SETTINGS]
     if unknown:
         parser.error(f"--settings: unknown setting(s) {unknown}; choose from {list(SETTINGS)}")
-    runs_dir = args.reuse or args.out
+    return args
+
+
+def train_sweeps(args: argparse.Namespace, runs_dir: Path) -> None:
+    """One multirun per env and setting into ``runs_dir``, skipping the seeds already there."""
     budget = [f"collector.total_frames={args.frames}"]
-    for env in envs:
-        for setting in settings:
+    for env in args.envs:
+        for setting in args.settings:
             label = f"{env}, {setting}"
             sweep_dir = runs_dir / sweep_name(env, setting)
             if args.no_train:
@@ -359,13 +358,50 @@ def main() -> None:
                 seeds,
                 args.jobs,
             )
-    if set(settings) != set(SETTINGS):
-        print(f"trained {settings} into {runs_dir}; the tables need both settings (--reuse)")
-        return
 
+
+def plot_collisions(by_key: dict[tuple[str, str], Result], envs: list[str], out: Path) -> None:
+    """Per env, both settings' cumulative training collisions in one plot under ``out``."""
+    for env in envs:
+        curves = {
+            setting: [training_collisions(run) for run in by_key[env, setting].runs]
+            for setting in SETTINGS
+        }
+        path = plot_learning_curves(
+            curves,
+            out / f"cumulative_collisions_{env}.png",
+            ylabel=f"cumulative collisions during training, {env}",
+        )
+        print(f"cumulative collisions plot: {path}")
+
+
+def layer_at_evaluation_table(
+    by_key: dict[tuple[str, str], Result], envs: list[str], episodes: int
+) -> None:
+    """MADDPG's final policies alone and behind Safe-MADDPG's layer, one row per env."""
+    print(
+        f"MADDPG's final policies behind the layer at evaluation only ({episodes} "
+        "worlds, the constraint model of the Safe-MADDPG run of the same seed):\n"
+    )
+    print(
+        "| env | seeds | collisions / episode, alone | reward, alone "
+        "| collisions, behind the layer | reward, behind the layer | collisions avoided |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for env in envs:
+        print(layer_at_evaluation(by_key[env, MADDPG], by_key[env, SAFE], episodes))
+
+
+def training_part(args: argparse.Namespace) -> None:
+    """Train (or reuse) the sweeps, then the tables, plots and verdicts over every setting."""
+    runs_dir = args.reuse or args.out
+    train_sweeps(args, runs_dir)
+    if set(args.settings) != set(SETTINGS):
+        print(f"trained {args.settings} into {runs_dir}; the tables need both settings (--reuse)")
+        return
     results = [
         Result(env, setting, evaluated_runs(runs_dir / sweep_name(env, setting)))
-        for env in envs
+        for env in args.envs
         for setting in SETTINGS
     ]
     empty = [f"{r.env}, {r.setting}" for r in results if not r.runs]
@@ -376,33 +412,21 @@ def main() -> None:
     print(table(results))
     print()
     by_key = {(r.env, r.setting): r for r in results}
-    for env in envs:
-        curves = {
-            setting: [training_collisions(run) for run in by_key[env, setting].runs]
-            for setting in SETTINGS
-        }
-        path = plot_learning_curves(
-            curves,
-            args.out / f"cumulative_collisions_{env}.png",
-            ylabel=f"cumulative collisions during training, {env}",
-        )
-        print(f"cumulative collisions plot: {path}")
+    plot_collisions(by_key, args.envs, args.out)
     print()
-    print(
-        f"MADDPG's final policies behind the layer at evaluation only ({args.eval_episodes} "
-        "worlds, the constraint model of the Safe-MADDPG run of the same seed):\n"
-    )
-    print(
-        "| env | seeds | collisions / episode, alone | reward, alone "
-        "| collisions, behind the layer | reward, behind the layer | collisions avoided |"
-    )
-    print("|---|---|---|---|---|---|---|")
-    for env in envs:
-        print(layer_at_evaluation(by_key[env, MADDPG], by_key[env, SAFE], args.eval_episodes))
+    layer_at_evaluation_table(by_key, args.envs, args.eval_episodes)
     print()
-    for env in envs:
+    for env in args.envs:
         for met, line in checks(by_key[env, SAFE], by_key[env, MADDPG]):
             print(f"{'PASS' if met else 'MISS'}  {line}")
+
+
+def main() -> None:
+    args = parse_args()
+    if args.part in ("scripted", "all"):
+        scripted_part(args.scripted_worlds)
+    if args.part in ("training", "all"):
+        training_part(args)
 
 
 if __name__ == "__main__":

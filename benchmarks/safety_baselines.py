@@ -28,7 +28,7 @@ baseline: the layer pays far less cost while learning (at most
 reward against cumulative training cost, one point per run) and the curves of the
 evaluation cost return and of the cumulative training cost.
 
-    python benchmarks/safety_baselines.py [--frames 300000] [--seeds 0,1,2] [--jobs 1]
+    python -m benchmarks.safety_baselines [--frames 300000] [--seeds 0,1,2] [--jobs 1]
         [--envs navigation,obstacles,uav] [--settings MADDPG,layer,...]
         [--out benchmarks/results/safety_baselines] [--reuse DIR] [--extra "..."]
 
@@ -44,16 +44,14 @@ import argparse
 import contextlib
 import functools
 import io
-import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from safety import ENVS, SAFE, setting_overrides  # noqa: E402
-from sweeps import (  # noqa: E402
+from benchmarks.safety import ENVS, SAFE, setting_overrides
+from benchmarks.sweeps import (
     ROOT,
     add_sweep_arguments,
     evaluated_runs,
@@ -63,10 +61,9 @@ from sweeps import (  # noqa: E402
     run_sweep,
     training_minutes,
 )
-
-from torchrl_safe_marl import evaluate  # noqa: E402
-from torchrl_safe_marl.report import Run  # noqa: E402
-from torchrl_safe_marl.training.plots import plot_learning_curves, plot_tradeoff  # noqa: E402
+from torchrl_safe_marl import evaluate
+from torchrl_safe_marl.report import Run
+from torchrl_safe_marl.training.plots import plot_learning_curves, plot_tradeoff
 
 COST_LIMITS = (0.25, 1.0)  # d: the bound on the episode's total cost
 SHAPING = (5, 20)  # multiples of the scenario's collision penalty

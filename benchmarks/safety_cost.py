@@ -31,7 +31,7 @@ The closed form handles one constraint and not the box, so its result can violat
 the others (the table's max violation); the soft QP leaves a violation where a
 multiplier would exceed ρ.
 
-    python benchmarks/safety_cost.py [--rows 10000] [--seconds 1] [--repeats 5]
+    python -m benchmarks.safety_cost [--rows 10000] [--seconds 1] [--repeats 5]
         [--rounds 20] [--envs navigation,obstacles] [--override key=value ...]
 """
 
@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
-import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,18 +51,16 @@ from omegaconf import DictConfig, open_dict
 from tensordict import TensorDictBase
 from torch import Tensor
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import Stopwatch, interleaved_rates, markdown_table  # noqa: E402
-
-from torchrl_safe_marl.safety.projection import (  # noqa: E402
+from benchmarks.timing import Stopwatch, interleaved_rates, markdown_table
+from torchrl_safe_marl.safety.projection import (
     ProjectionResult,
     closed_form_projection,
     joint_constraint_matrix,
     joint_projection,
     qp_projection,
 )
-from torchrl_safe_marl.training.experiment import Experiment  # noqa: E402
-from torchrl_safe_marl.training.metrics import (  # noqa: E402
+from torchrl_safe_marl.training.experiment import Experiment
+from torchrl_safe_marl.training.metrics import (
     completed_episodes,
     mean_of,
     safety_stats,
@@ -349,7 +346,7 @@ def layer_share(overrides: list[str], rounds: int) -> dict[str, RoundShare]:
 # ----------------------------------------------------------------------------- main
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", type=int, default=10_000, help="agent-rows B·N per call")
     parser.add_argument("--seconds", type=float, default=1.0, help="time per cell and round")
@@ -359,15 +356,17 @@ def main() -> None:
     parser.add_argument(
         "--override", nargs="*", default=[], help="extra Hydra overrides of both runs"
     )
-    args = parser.parse_args()
-    torch.set_num_threads(1)
+    return parser.parse_args()
 
+
+def projection_table(rows: int, seconds: float, repeats: int) -> None:
+    """Each projection method's rate per regime of active constraints."""
     print(
-        f"projections: {args.rows} agent-rows per call, K={N_CONSTRAINTS}, A={N_ACTIONS}, "
-        f"float32, medians of {args.repeats} interleaved rounds of {args.seconds:g} s\n",
+        f"projections: {rows} agent-rows per call, K={N_CONSTRAINTS}, A={N_ACTIONS}, "
+        f"float32, medians of {repeats} interleaved rounds of {seconds:g} s\n",
         flush=True,
     )
-    rates = projection_rates(args.rows, args.seconds, args.repeats)
+    rates = projection_rates(rows, seconds, repeats)
     print(
         markdown_table(
             (
@@ -394,17 +393,22 @@ def main() -> None:
         )
     )
 
-    cfg = compose_config([*SAFE_OVERRIDES, *args.override])
+
+def training_round_table(
+    envs: list[str], override: list[str], rounds: int
+) -> list[tuple[str, float, float]]:
+    """Timed training rounds per env and setting; (env, layer share, round overhead) per env."""
+    cfg = compose_config([*SAFE_OVERRIDES, *override])
     print(
         f"\ntraining rounds: {cfg.env.num_envs} worlds, {cfg.collector.frames_per_batch} "
         f"frames and {cfg.train.updates_per_batch} updates of batch {cfg.buffer.batch_size} "
         f"per round; safety: model={cfg.safety.model} solver={cfg.safety.solver} "
-        f"soft={cfg.safety.soft}; {args.rounds} rounds of each setting, interleaved (medians)\n",
+        f"soft={cfg.safety.soft}; {rounds} rounds of each setting, interleaved (medians)\n",
         flush=True,
     )
     rows, checks = [], []
-    for env in args.envs.split(","):
-        shares = layer_share([f"env={env}", *args.override], args.rounds)
+    for env in envs:
+        shares = layer_share([f"env={env}", *override], rounds)
         for s in shares.values():
             rate = s.median("intervention_rate")
             rows.append(
@@ -433,13 +437,27 @@ def main() -> None:
         "intervention rate",
     )
     print(markdown_table(header, rows))
-    print()
+    return checks
+
+
+def print_round_verdicts(checks: list[tuple[str, float, float]]) -> None:
+    """PASS when the safety layer takes less than the target share of a training round."""
     for env, share, overhead in checks:
         print(
             f"{'PASS' if share < TARGET_SHARE else 'MISS'}  {env}: safety layer share of a "
             f"training round < {100 * TARGET_SHARE:.0f} %: {100 * share:.1f} % "
             f"(Safe-MADDPG round {100 * overhead:+.0f} % against MADDPG's)"
         )
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(1)
+
+    projection_table(args.rows, args.seconds, args.repeats)
+    checks = training_round_table(args.envs.split(","), args.override, args.rounds)
+    print()
+    print_round_verdicts(checks)
 
 
 if __name__ == "__main__":

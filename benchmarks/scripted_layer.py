@@ -13,7 +13,7 @@ states (seed ``seed``), plain and behind each layer; measured per setting:
 
 Targets on ``N = 5`` and ``N = 10``: at least 99 % fewer collisions with the analytic
 model while the UAVs keep at least 80 % of the plain run's progress. Used by
-``benchmarks/safety.py --part scripted``.
+``python -m benchmarks.safety --part scripted``.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ The table gives the per-agent rates (mean over seeds and worlds), the mean time 
 goal of the agents that reach it (first step within 0.1) and the wall time; one plot
 per density shows success against N, one line per method.
 
-    python benchmarks/swarm_scaling.py [--densities 0.5,2,8] [--agents 8,64,256,1024]
+    python -m benchmarks.swarm_scaling [--densities 0.5,2,8] [--agents 8,64,256,1024]
         [--seeds 3] [--checkpoints NAME=RUN[,RUN...] ...] [--out docs/figures]
         [--scenario uav --agents 5,64,512]
 """
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -37,15 +36,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import markdown_table  # noqa: E402
-
-from torchrl_safe_marl.config_dir import compose_option, config_dir  # noqa: E402
-from torchrl_safe_marl.envs.scripted import scripted_controller  # noqa: E402
-from torchrl_safe_marl.training import builders  # noqa: E402
-from torchrl_safe_marl.training.checkpoint import load_checkpoint  # noqa: E402
-from torchrl_safe_marl.training.experiment import Experiment  # noqa: E402
-from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes  # noqa: E402
+from benchmarks.timing import markdown_table
+from torchrl_safe_marl.config_dir import compose_option, config_dir
+from torchrl_safe_marl.envs.scripted import scripted_controller
+from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training.checkpoint import load_checkpoint
+from torchrl_safe_marl.training.experiment import Experiment
+from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episodes
 
 PROTOCOL = {"max_steps": 256}  # GCBF+: 256 steps (of dt = 0.03 on swarm)
 SWARM_PROTOCOL = {"max_travel": 2.0, "agent_size": 0.05, "min_separation": 0.2, "goal_radius": 0.1}

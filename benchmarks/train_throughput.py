@@ -46,7 +46,7 @@ envs compute the same reward (our navigation scenario is mpe2's simple_spread wi
 overall frames/s and ≥ 3× in updates/s; ours reaches ``--target-reward`` (−35)
 within the budget.
 
-    python benchmarks/train_throughput.py [--seconds 60] [--eval-every 10]
+    python -m benchmarks.train_throughput [--seconds 60] [--eval-every 10]
         [--frames-per-batch 1000] [--updates-per-batch 100] [--batch-size 1024]
         [--num-envs 50] [--init-random-frames 0] [--profile-steps 0]
         [--override critic=knn critic.k=2 ...]
@@ -59,12 +59,10 @@ import cProfile
 import io
 import pstats
 import statistics
-import sys
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -73,17 +71,15 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorSpec
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs import EnvBase, ExplorationType, PettingZooWrapper, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, TanhModule
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-sys.path.insert(0, str(Path(__file__).parent))
-from timing import Stopwatch, interleaved_rates, markdown_table  # noqa: E402
-from update_floor import bare_gradient_step  # noqa: E402
-
-from torchrl_safe_marl.training.experiment import Experiment  # noqa: E402
+from benchmarks.timing import Stopwatch, interleaved_rates, markdown_table
+from benchmarks.update_floor import bare_gradient_step
+from torchrl_safe_marl.training.experiment import Experiment
 
 REFERENCE_GROUP = "agent"  # the group name of TorchRL's PettingZooWrapper over mpe2
 
@@ -247,25 +243,17 @@ def reference_evaluate(
     return statistics.mean(rewards)
 
 
-def build_reference(cfg: DictConfig) -> TrainingLoop:
-    """TorchRL's multi-agent DDPG tutorial parts on mpe2, with our config's sizes and rates."""
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    group = REFERENCE_GROUP
-    n_agents, max_steps = cfg.env.n_agents, cfg.env.max_steps
-    env = mpe2_simple_spread(n_agents, max_steps, cfg.seed)
-    eval_env = mpe2_simple_spread(n_agents, max_steps, cfg.seed + 10_000)
-    observation_dim = env.observation_spec[group, "observation"].shape[-1]
-    action_spec = env.full_action_spec[group, "action"]
-    action_dim = action_spec.shape[-1]
-    num_cells = list(cfg.algo.num_cells)
-
-    actor = TensorDictSequential(
+def reference_actor(
+    cfg: DictConfig, observation_dim: int, action_spec: TensorSpec
+) -> TensorDictSequential:
+    """The tutorial's decentralized actor: an MLP per agent, squashed into the action box."""
+    group, num_cells = REFERENCE_GROUP, list(cfg.algo.num_cells)
+    return TensorDictSequential(
         TensorDictModule(
             MultiAgentMLP(
                 n_agent_inputs=observation_dim,
-                n_agent_outputs=action_dim,
-                n_agents=n_agents,
+                n_agent_outputs=action_spec.shape[-1],
+                n_agents=cfg.env.n_agents,
                 centralized=False,
                 share_params=cfg.algo.share_params,
                 depth=len(num_cells),
@@ -277,15 +265,14 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
         ),
         TanhModule(in_keys=[(group, "param")], out_keys=[(group, "action")], spec=action_spec),
     )
-    exploration = AdditiveGaussianModule(
-        spec=action_spec,
-        sigma_init=cfg.exploration.sigma_init,
-        sigma_end=cfg.exploration.sigma_end,
-        annealing_num_steps=cfg.exploration.annealing_num_steps,
-        action_key=(group, "action"),
-    )
-    critic_cells = list(cfg.critic.num_cells)
-    critic = TensorDictSequential(
+
+
+def reference_critic(
+    cfg: DictConfig, observation_dim: int, action_dim: int
+) -> TensorDictSequential:
+    """The tutorial's centralized critic of every agent's observation and action."""
+    group, critic_cells = REFERENCE_GROUP, list(cfg.critic.num_cells)
+    return TensorDictSequential(
         TensorDictModule(
             lambda observation, action: torch.cat([observation, action], dim=-1),
             in_keys=[(group, "observation"), (group, "action")],
@@ -295,7 +282,7 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
             MultiAgentMLP(
                 n_agent_inputs=observation_dim + action_dim,
                 n_agent_outputs=1,
-                n_agents=n_agents,
+                n_agents=cfg.env.n_agents,
                 centralized=True,
                 share_params=False,
                 depth=len(critic_cells),
@@ -306,6 +293,13 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
             out_keys=[(group, "state_action_value")],
         ),
     )
+
+
+def reference_update(
+    cfg: DictConfig, actor: TensorDictModuleBase, critic: TensorDictModuleBase
+) -> Callable[[TensorDictBase], None]:
+    """The tutorial's DDPG loss, Adam optimizers and soft target update, as one gradient step."""
+    group = REFERENCE_GROUP
     loss = DDPGLoss(actor_network=actor, value_network=critic, delay_value=True, loss_function="l2")
     loss.set_keys(
         state_action_value=(group, "state_action_value"),
@@ -335,6 +329,30 @@ def build_reference(cfg: DictConfig) -> TrainingLoop:
             optimizer.zero_grad()
         target_updater.step()
 
+    return update
+
+
+def build_reference(cfg: DictConfig) -> TrainingLoop:
+    """TorchRL's multi-agent DDPG tutorial parts on mpe2, with our config's sizes and rates."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    group = REFERENCE_GROUP
+    n_agents, max_steps = cfg.env.n_agents, cfg.env.max_steps
+    env = mpe2_simple_spread(n_agents, max_steps, cfg.seed)
+    eval_env = mpe2_simple_spread(n_agents, max_steps, cfg.seed + 10_000)
+    observation_dim = env.observation_spec[group, "observation"].shape[-1]
+    action_spec = env.full_action_spec[group, "action"]
+
+    actor = reference_actor(cfg, observation_dim, action_spec)
+    exploration = AdditiveGaussianModule(
+        spec=action_spec,
+        sigma_init=cfg.exploration.sigma_init,
+        sigma_end=cfg.exploration.sigma_end,
+        annealing_num_steps=cfg.exploration.annealing_num_steps,
+        action_key=(group, "action"),
+    )
+    critic = reference_critic(cfg, observation_dim, action_spec.shape[-1])
+    update = reference_update(cfg, actor, critic)
     collector = Collector(
         env,
         TensorDictSequential(actor, exploration),
@@ -498,7 +516,7 @@ def update_rates(
     return interleaved_rates(steps, seconds, repeats)
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="training time per loop")
     parser.add_argument("--eval-every", type=float, default=10.0, help="seconds between evals")
@@ -534,12 +552,11 @@ def main() -> None:
     parser.add_argument(
         "--override", nargs="*", default=[], help="extra Hydra overrides for ours (and sizes)"
     )
-    args = parser.parse_args()
-    torch.set_num_threads(1)
+    return parser.parse_args()
 
-    cfg = compose_config(args)
-    builds = {"ours": build_ours, "reference": build_reference}
-    names = ("ours", "reference") if args.loops == "both" else (args.loops,)
+
+def print_schedule(args: argparse.Namespace, cfg: DictConfig) -> None:
+    """The schedule both loops train on, and what differs between them."""
     print(
         f"schedule: {args.updates_per_batch} updates per {args.frames_per_batch} frames, "
         f"batch {args.batch_size}, {args.init_random_frames} random frames first, "
@@ -549,7 +566,10 @@ def main() -> None:
         f"both: actor share_params={cfg.algo.share_params}, reference critic share_params=False\n",
         flush=True,
     )
-    loops = {name: builds[name](cfg) for name in names}
+
+
+def train_loops(args: argparse.Namespace, loops: dict[str, TrainingLoop]) -> dict[str, LoopResult]:
+    """Each loop's budgeted run, interleaved, and the wall clock and CPU share they took."""
     runs = {
         name: BudgetedRun(
             loop,
@@ -564,12 +584,15 @@ def main() -> None:
     wall, cpu = time.perf_counter(), time.process_time()
     run_interleaved(list(runs.values()))
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    results = {name: run.result for name, run in runs.items()}
     print(
         f"{wall:.0f} s wall clock; this process used {100 * cpu / wall:.0f}% of one core "
         "(less than 100%: outside load on the shared machine slowed both loops alike)"
     )
+    return {name: run.result for name, run in runs.items()}
 
+
+def results_table(results: dict[str, LoopResult]) -> str:
+    """One row per loop, and the ratio ours / reference where both ran."""
     header = (
         "loop",
         "train s",
@@ -595,8 +618,7 @@ def main() -> None:
         )
         for r in results.values()
     ]
-    both = "ours" in results and "reference" in results
-    if both:
+    if "ours" in results and "reference" in results:
         ours, ref = results["ours"], results["reference"]
         rows.append(
             (
@@ -611,19 +633,24 @@ def main() -> None:
                 "",
             )
         )
-    print()
-    print(markdown_table(header, rows))
+    return markdown_table(header, rows)
 
+
+def curve_table(results: dict[str, LoopResult]) -> str:
+    """Every evaluation checkpoint of every loop."""
     curve = [
         (r.name, c.train_s, c.frames, c.updates, c.reward)
         for r in results.values()
         for c in r.checkpoints
     ]
-    print()
-    print(markdown_table(("loop", "train s", "frames", "updates", "eval reward"), curve))
+    return markdown_table(("loop", "train s", "frames", "updates", "eval reward"), curve)
 
-    print()
+
+def print_verdicts(results: dict[str, LoopResult], target_reward: float) -> None:
+    """PASS/MISS on the throughput ratios and on reaching ``target_reward`` first."""
+    both = "ours" in results and "reference" in results
     if both:
+        ours, ref = results["ours"], results["reference"]
         checks = [
             ("overall frames/s ≥ 10× the reference", ours.overall_fps / ref.overall_fps, 10.0),
             ("updates/s ≥ 3× the reference", ours.updates_per_s / ref.updates_per_s, 3.0),
@@ -631,47 +658,67 @@ def main() -> None:
         for label, ratio, target in checks:
             print(f"{'PASS' if ratio >= target else 'MISS'}  {label}: {ratio:.2f}×")
     for result in results.values():
-        reached = result.first_reaching(args.target_reward)
+        reached = result.first_reaching(target_reward)
         best = max(c.reward for c in result.checkpoints)
         status = (
-            f"reaches {args.target_reward:g} after {reached.train_s:.0f} s ({reached.frames} frames)"
+            f"reaches {target_reward:g} after {reached.train_s:.0f} s ({reached.frames} frames)"
             if reached
-            else f"does not reach {args.target_reward:g} in {result.train_s:.0f} s (best {best:.1f})"
+            else f"does not reach {target_reward:g} in {result.train_s:.0f} s (best {best:.1f})"
         )
         print(f"      {result.name}: {status}")
     if both:
-        ours_reached = ours.first_reaching(args.target_reward)
-        ref_reached = ref.first_reaching(args.target_reward)
+        ours_reached = ours.first_reaching(target_reward)
+        ref_reached = ref.first_reaching(target_reward)
         ok = ours_reached is not None and (
             ref_reached is None or ours_reached.train_s < ref_reached.train_s
         )
         print(
-            f"{'PASS' if ok else 'MISS'}  ours reaches {args.target_reward:g} within the budget "
+            f"{'PASS' if ok else 'MISS'}  ours reaches {target_reward:g} within the budget "
             "before the reference does"
         )
 
-    if args.update_repeats:
-        rates = update_rates(loops, cfg, seconds=2.0, repeats=args.update_repeats)
-        floor = rates["bare torch floor"]
-        rows = [(name, value, f"{value / floor:.2f}×") for name, value in rates.items()]
-        print(
-            f"\nupdate only, on a fixed minibatch (median of {args.update_repeats} interleaved "
-            "2-s rounds):"
-        )
-        print(markdown_table(("update", "updates/s", "of the floor"), rows))
-        if "reference" in loops:
-            reference = rates["reference"]
-            print(
-                f"the floor is {floor / reference:.2f}× the reference: no implementation of "
-                "these networks at this batch size gets much further above the reference"
-            )
 
+def print_update_floor(loops: dict[str, TrainingLoop], cfg: DictConfig, repeats: int) -> None:
+    """The update alone on a fixed minibatch, against the bare-torch floor."""
+    rates = update_rates(loops, cfg, seconds=2.0, repeats=repeats)
+    floor = rates["bare torch floor"]
+    rows = [(name, value, f"{value / floor:.2f}×") for name, value in rates.items()]
+    print(f"\nupdate only, on a fixed minibatch (median of {repeats} interleaved 2-s rounds):")
+    print(markdown_table(("update", "updates/s", "of the floor"), rows))
+    if "reference" in loops:
+        reference = rates["reference"]
+        print(
+            f"the floor is {floor / reference:.2f}× the reference: no implementation of "
+            "these networks at this batch size gets much further above the reference"
+        )
+
+
+def print_profiles(loops: dict[str, TrainingLoop], steps: int) -> None:
+    for loop, report in zip(loops.values(), profile_updates(list(loops.values()), steps)):
+        print(f"\ncProfile of {steps} gradient steps, {loop.name}:")
+        print(report)
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(1)
+
+    cfg = compose_config(args)
+    builds = {"ours": build_ours, "reference": build_reference}
+    names = ("ours", "reference") if args.loops == "both" else (args.loops,)
+    print_schedule(args, cfg)
+    loops = {name: builds[name](cfg) for name in names}
+    results = train_loops(args, loops)
+    print()
+    print(results_table(results))
+    print()
+    print(curve_table(results))
+    print()
+    print_verdicts(results, args.target_reward)
+    if args.update_repeats:
+        print_update_floor(loops, cfg, args.update_repeats)
     if args.profile_steps:
-        for loop, report in zip(
-            loops.values(), profile_updates(list(loops.values()), args.profile_steps)
-        ):
-            print(f"\ncProfile of {args.profile_steps} gradient steps, {loop.name}:")
-            print(report)
+        print_profiles(loops, args.profile_steps)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ def _registries(schema_class: type, prefix: str = "") -> list[tuple[str, str]]:
     return found
 
 
-REGISTRIES = sorted({entry for cls in schema.SCHEMAS.values() for entry in _registries(cls)})
+REGISTRIES = sorted({entry for cls in schema.schemas().values() for entry in _registries(cls)})
 
 
 @pytest.mark.parametrize(("key", "path"), REGISTRIES)
@@ -61,9 +61,10 @@ def test_the_schema_reads_the_registries_themselves() -> None:
 @pytest.mark.parametrize(
     ("overrides", "types"),
     [
-        ([], {"algo": "OffPolicyAlgoConfig", "safety": "SafetyConfig"}),
-        (["algo=iddpg"], {"algo": "OffPolicyAlgoConfig", "critic": "CriticConfig"}),
-        (["algo=reinforce"], {"algo": "ReinforceAlgoConfig"}),
+        ([], {"algo": "MADDPGConfig", "safety": "SafetyConfig"}),
+        (["algo=iddpg"], {"algo": "MADDPGConfig", "critic": "CriticConfig"}),
+        (["algo=maddpg_lagrangian"], {"algo": "MADDPGLagrangianConfig"}),
+        (["algo=reinforce"], {"algo": "ReinforceConfig"}),
         (["collector=multi_sync"], {"collector": "MultiSyncCollectorConfig"}),
         (["safety=layer"], {"safety": "SafetyLayerConfig"}),
         (["safety=learned"], {"safety": "SafetyLayerConfig"}),
@@ -74,6 +75,7 @@ def test_the_app_composes_onto_the_schemas(overrides: list[str], types: dict[str
     assert OmegaConf.get_type(cfg) is schema.TrainConfig
     for group, name in types.items():
         assert OmegaConf.get_type(cfg[group]).__name__ == name
+    assert OmegaConf.get_type(cfg.algo) is ALGORITHMS[cfg.algo.name].config_class
     validate(cfg)
 
 

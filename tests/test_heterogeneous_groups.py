@@ -11,14 +11,14 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe_marl.envs import EntitySpec, ParticleEnv, ParticleSimulator, World, parallel_env
 from torchrl_safe_marl.envs.scenarios import Constraints
-from torchrl_safe_marl.envs.scenarios.base import GroupActions
+from torchrl_safe_marl.envs.scenarios.base import GroupActions, Scenario
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
-from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
-class Beacon(NeighbourConstraints):
+class Beacon(Scenario):
     """A static beacon that speaks and ``n_movers`` movers that hear it.
 
     Beacon: observes its position (2), says ``dim_c = 2`` values, cannot move.
@@ -32,7 +32,7 @@ class Beacon(NeighbourConstraints):
     def __init__(self, n_movers: int = 3, movers_speak: bool = False) -> None:
         super().__init__(1 + n_movers)
         self.movers_speak = movers_speak
-        self._init_neighbour_constraints(None, None, 0.0, agent_partners=n_movers - 1)
+        self.collision = CollisionConstraints(None, None, 0.0, agent_partners=n_movers - 1)
         movers = np.arange(self.n_agents) > 0
         self._mover_pairs = movers[:, None] & movers[None, :]
 
@@ -64,7 +64,7 @@ class Beacon(NeighbourConstraints):
         return np.zeros((world.num_envs, self.n_agents))
 
     def constraints(self, world: World) -> Constraints:
-        return self.neighbour_constraints(world, self.accel, agent_pairs=self._mover_pairs)
+        return self.collision.constraints(world, self.accel, agent_pairs=self._mover_pairs)
 
     def collisions(self, world: World) -> np.ndarray:
         return overlap_counts(world, slice(0, self.n_agents))

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import learning  # noqa: E402
-
-from torchrl_safe_marl.report import Run  # noqa: E402
+from benchmarks import learning
+from torchrl_safe_marl.report import Run
 
 
 def _run(steps: list[int], rewards: list[float]) -> Run:

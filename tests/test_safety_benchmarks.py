@@ -3,22 +3,17 @@ and benchmarks/safety_baselines.py."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from app_config import TINY_RUN, compose_config
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import safety  # noqa: E402
-import safety_baselines  # noqa: E402
-import safety_cost  # noqa: E402
-from app_config import TINY_RUN, compose_config  # noqa: E402
-
-from torchrl_safe_marl import evaluate  # noqa: E402
-from torchrl_safe_marl.report import Run  # noqa: E402
-from torchrl_safe_marl.train import train  # noqa: E402
+from benchmarks import safety, safety_baselines, safety_cost
+from torchrl_safe_marl import evaluate
+from torchrl_safe_marl.report import Run
+from torchrl_safe_marl.train import train
 
 TINY_ROUNDS = [
     "env.num_envs=4",
@@ -117,7 +112,7 @@ def test_checks_compare_safe_maddpg_with_maddpg() -> None:
 
 
 def test_missing_seeds_are_those_without_a_run_that_saved_its_last_frame(tmp_path) -> None:
-    from sweeps import missing_seeds
+    from benchmarks.sweeps import missing_seeds
 
     for seed, frames in ((0, 1000), (1, 500), (2, 1000)):
         run = tmp_path / str(seed)
@@ -162,7 +157,7 @@ def test_layer_at_evaluation_puts_the_safe_runs_model_behind_the_maddpg_policy(t
 
 
 def test_run_sweep_trains_each_seed_into_its_own_directory(tmp_path) -> None:
-    from sweeps import missing_seeds, run_sweep
+    from benchmarks.sweeps import missing_seeds, run_sweep
 
     tiny = [
         "env.num_envs=4",

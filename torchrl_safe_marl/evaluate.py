@@ -215,23 +215,12 @@ def _unusable(error: CheckpointError) -> SystemExit:
     return SystemExit(f"checkpoint error: {error}")
 
 
-def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
-    """Evaluate ``checkpoint=PATH`` (see the module docstring); the metrics of each policy.
-
-    A checkpoint (or ``layer=`` model file) that is missing, truncated, corrupted, foreign
-    or holds anything but data ends the command with one line naming the file: it is read
-    with ``torch.load(weights_only=True)``, so nothing in it runs.
-    """
-    options = parse_options(sys.argv[1:] if argv is None else argv)
-    try:
-        state = load_checkpoint(options.checkpoint)
-    except CheckpointError as error:
-        raise _unusable(error) from None
+def evaluation_config(state: dict, options: DictConfig) -> DictConfig:
+    """The run's config of ``state`` with the evaluation's overrides and episodes on top;
+    the env computes constraints where the run trained behind a layer or ``layer=`` adds one."""
     cfg = OmegaConf.create(state["config"])
-    out = Path(options.out or Path(cfg.run_dir) / "evaluation")
-    out.mkdir(parents=True, exist_ok=True)
     adds_layer = options.layer not in (None, "off")
-    cfg = OmegaConf.merge(
+    return OmegaConf.merge(
         cfg,
         options.overrides,
         {
@@ -239,6 +228,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             "env": {"constraints": bool(cfg.safety.enabled) or adds_layer},
         },
     )
+
+
+def evaluation_experiment(cfg: DictConfig, state: dict, options: DictConfig) -> Experiment:
+    """The evaluation :class:`Experiment` with the checkpoint's policy loaded; a config,
+    model file or network-size error ends the command in one line."""
     try:
         experiment = Experiment(cfg, training=False, eval_seed=options.seed)
         experiment.load_policy(state)
@@ -254,40 +248,56 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             f"{OmegaConf.to_container(options.overrides)} (an observation that grows with the "
             f"agents needs local observations, env.num_agent_neighbors): {cause}"
         ) from None
-    torch.manual_seed(options.seed)
-    algorithm, env = experiment.algorithm, experiment.eval_env
-    groups = algorithm.teams
-    actor, safety = algorithm.actor, algorithm.safety
-    if options.actor == "target":
-        params = target_actor_state(state, algorithm.loss, cfg.algo.name, list(algorithm.groups))
-        actor.load_state_dict(params)
-    if options.layer == "off":
-        safety = None
-    elif options.layer is not None:
-        try:
-            safety = added_layer(cfg, env, str(options.layer), options.overrides)
-        except ConfigError as error:
-            raise SystemExit(f"config error: {error}") from None
-        except CheckpointError as error:
-            raise _unusable(error) from None
-    max_steps = cfg.env.max_steps
+    return experiment
 
-    policies = {
-        "checkpoint": actor if safety is None else TensorDictSequential(actor, safety),
-        "random": random_policy(env),
-    }
+
+def evaluated_layer(
+    cfg: DictConfig, env: EnvBase, options: DictConfig, trained: SafetyLayer | None
+) -> SafetyLayer | None:
+    """The safety layer the policy is evaluated behind: the run's own (``trained``), none
+    (``layer=off``) or the one ``layer=`` adds; errors end the command in one line."""
+    if options.layer == "off":
+        return None
+    if options.layer is None:
+        return trained
+    try:
+        return added_layer(cfg, env, str(options.layer), options.overrides)
+    except ConfigError as error:
+        raise SystemExit(f"config error: {error}") from None
+    except CheckpointError as error:
+        raise _unusable(error) from None
+
+
+def policy_zoo(
+    checkpoint: Policy,
+    env: EnvBase,
+    groups: dict[str, dict[str, slice]],
+    cfg: DictConfig,
+    group: str,
+) -> dict[str, Policy]:
+    """The policies compared, by name: the checkpoint's, a uniformly random one, the
+    checkpoint's with each team (and, with several groups, each group) random, and the
+    scripted controller where the scenario has one."""
+    policies = {"checkpoint": checkpoint, "random": random_policy(env)}
     for group, teams in groups.items():
         opponents = {**teams, **({group: slice(None)} if len(groups) > 1 else {})}
         for team, members in opponents.items():
             policies[f"checkpoint, random {team}"] = with_random_team(
-                policies["checkpoint"], env, group, members
+                checkpoint, env, group, members
             )
-    scripted = scripted_controller(cfg.env.scenario, cfg.env, algorithm.agents.group)
+    scripted = scripted_controller(cfg.env.scenario, cfg.env, group)
     if scripted is not None:
         policies["scripted"] = scripted
+    return policies
+
+
+def evaluate_policies(
+    env: EnvBase, policies: dict[str, Policy], groups: dict, seed: int, max_steps: int
+) -> tuple[dict[str, dict[str, float]], dict[str, TensorDictBase]]:
+    """Each policy's metrics and rollout, every rollout from the same ``seed``."""
     results, rollouts = {}, {}
     for name, candidate in policies.items():
-        env.set_seed(options.seed)
+        env.set_seed(seed)
         rollouts[name] = evaluation_rollout(env, candidate, max_steps)
         summaries = first_episodes(rollouts[name], groups)
         results[name] = {
@@ -295,7 +305,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             "episode_reward_std": summaries["episode_reward"].std().item(),
             **safety_stats(rollouts[name], groups),
         }
+    return results, rollouts
 
+
+def table_metrics(groups: dict, measured: dict[str, float], behind_layer: bool) -> list[str]:
+    """The table's columns: the metrics of ``measured`` (the checkpoint's) in order."""
     metrics = [
         "episode_reward",
         "episode_reward_std",
@@ -307,33 +321,35 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         "distance",
         "success",
         *(  # per-agent rates, where measured (reach and success: agents with goals)
-            rate
-            for rate in ("safety_rate", "reach_rate", "success_rate")
-            if rate in results["checkpoint"]
+            rate for rate in ("safety_rate", "reach_rate", "success_rate") if rate in measured
         ),
         "length",
     ]
-    metrics += sorted(key for key in results["checkpoint"] if key.startswith("final_"))
-    if safety is not None:
+    metrics += sorted(key for key in measured if key.startswith("final_"))
+    if behind_layer:
         metrics += ["correction", "infeasible"]
-    print(
-        f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
-        f"({state['counters']['frames']} frames, {options.actor} actor"
-        f"{'' if options.layer is None else ', behind the layer ' + str(options.layer)})\n"
-    )
+    return metrics
+
+
+def print_table(results: dict[str, dict[str, float]], metrics: list[str]) -> None:
+    """A markdown table of ``metrics``, one row a policy (``–`` where not measured)."""
     print("| policy | " + " | ".join(metrics) + " |")
     print("|---" * (len(metrics) + 1) + "|")
     for name, values in results.items():
         cells = (f"{values[m]:.2f}" if m in values else "–" for m in metrics)
         print(f"| {name} | " + " | ".join(cells) + " |")
 
-    rollout = rollouts["checkpoint"]
+
+def save_plots(
+    rollout: TensorDictBase, env: EnvBase, groups: dict, count: int, scenario: str, out: Path
+) -> None:
+    """Trajectory plots of the first ``count`` worlds' first episodes, each path printed."""
     base = base_env(env)
     radii = base.simulator.world.entities.size
     rewards = sum(rollout["next", group, "reward"].sum((-2, -1)) for group in groups)  # [B, T]
     positions = agent_positions(rollout, groups)
     done = rollout["next", "done"].squeeze(-1)
-    for index in range(min(options.plots, options.episodes)):
+    for index in range(count):
         length = int(done[index].nonzero()[0]) + 1
         path = plot_trajectories(
             positions[index, :length].numpy(),
@@ -341,11 +357,49 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             out / f"trajectory_{index}.png",
             agent_radius=float(radii[0]),
             entity_radii=radii[base.n_agents :],
-            title=f"{cfg.env.scenario}, episode reward {rewards[index, :length].sum():.1f}",
+            title=f"{scenario}, episode reward {rewards[index, :length].sum():.1f}",
         )
         print(f"trajectory plot: {path}")
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """Evaluate ``checkpoint=PATH`` (see the module docstring); the metrics of each policy.
+
+    A checkpoint (or ``layer=`` model file) that is missing, truncated, corrupted, foreign
+    or holds anything but data ends the command with one line naming the file: it is read
+    with ``torch.load(weights_only=True)``, so nothing in it runs.
+    """
+    options = parse_options(sys.argv[1:] if argv is None else argv)
+    try:
+        state = load_checkpoint(options.checkpoint)
+    except CheckpointError as error:
+        raise _unusable(error) from None
+    out = Path(options.out or Path(OmegaConf.create(state["config"]).run_dir) / "evaluation")
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = evaluation_config(state, options)
+    experiment = evaluation_experiment(cfg, state, options)
+    torch.manual_seed(options.seed)
+    algorithm, env = experiment.algorithm, experiment.eval_env
+    groups, actor = algorithm.teams, algorithm.actor
+    if options.actor == "target":
+        params = target_actor_state(state, algorithm.loss, cfg.algo.name, list(algorithm.groups))
+        actor.load_state_dict(params)
+    safety = evaluated_layer(cfg, env, options, algorithm.safety)
+    checkpoint = actor if safety is None else TensorDictSequential(actor, safety)
+    policies = policy_zoo(checkpoint, env, groups, cfg, algorithm.agents.group)
+    results, rollouts = evaluate_policies(env, policies, groups, options.seed, cfg.env.max_steps)
+    metrics = table_metrics(groups, results["checkpoint"], safety is not None)
+    print(
+        f"{options.episodes} episodes of {cfg.env.scenario}, checkpoint {options.checkpoint} "
+        f"({state['counters']['frames']} frames, {options.actor} actor"
+        f"{'' if options.layer is None else ', behind the layer ' + str(options.layer)})\n"
+    )
+    print_table(results, metrics)
+    count = min(options.plots, options.episodes)
+    save_plots(rollouts["checkpoint"], env, groups, count, cfg.env.scenario, out)
     if options.gif:
-        print(f"animation:       {save_gif(rollout, env, groups, out / 'episode_0.gif')}")
+        gif = save_gif(rollouts["checkpoint"], env, groups, out / "episode_0.gif")
+        print(f"animation:       {gif}")
     return results
 
 

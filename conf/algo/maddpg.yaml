@@ -1,6 +1,6 @@
 # MADDPG (Lowe et al. 2017): decentralised actors, per-agent critics.
 defaults:
-  - optional /schema@_here_: algo_off_policy
+  - optional /schema@_here_: algo_maddpg
   - _self_
 name: maddpg
 gamma: 0.95                # discount

@@ -2,7 +2,7 @@
 # λ >= 0 moved toward the episode cost limit after every collected batch.
 defaults:
   - maddpg
-  - override /schema@_here_: algo_lagrangian
+  - override /schema@_here_: algo_maddpg_lagrangian
   - _self_
 name: maddpg_lagrangian
 cost_limit: 1.0            # d: the bound on the episode cost return (the group's total cost)

@@ -6,6 +6,12 @@ loss, target updater and optimisers. It owns :meth:`Algorithm.process_batch`, wh
 stored transition holds, and :meth:`Algorithm.update`, one gradient step;
 :class:`~torchrl_safe_marl.training.experiment.Experiment` does the rest (collect,
 store, evaluate, checkpoint) the same way for every algorithm.
+
+Its config is a dataclass beside it (:attr:`Algorithm.config_class`, an
+:class:`~torchrl_safe_marl.algorithms.config.AlgoConfig`), the schema of its
+``conf/algo/<name>.yaml``; what its config must agree on with the other groups
+(``critic``, ``exploration``, ``safety``, ``collector``) it checks in
+:meth:`Algorithm.validate`. Both are read through the registry ``ALGORITHMS``.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
+from torchrl_safe_marl.algorithms.config import AlgoConfig
 from torchrl_safe_marl.algorithms.update import gradient_step
 from torchrl_safe_marl.envs.groups import Agents, groups_of
 from torchrl_safe_marl.errors import ConfigError
@@ -43,6 +50,8 @@ class Algorithm(ABC):
 
     on_policy: ClassVar[bool] = False  # True: the update consumes the collected batch itself
     several_groups: ClassVar[bool] = False  # True: it trains envs with several agent groups
+    # the schema of ``cfg.algo`` (its YAML's keys and their checks); every subclass names one
+    config_class: ClassVar[type[AlgoConfig]]
 
     actor: TensorDictModuleBase
     loss: LossModule
@@ -63,6 +72,13 @@ class Algorithm(ABC):
                 "sizes agree, or use algo=maddpg"
             )
         self.safety = safety
+
+    @classmethod
+    def validate(cls, cfg: DictConfig) -> None:
+        """Raise :class:`ConfigError`, naming the keys, where ``cfg``'s other groups do not
+        suit this algorithm (called by :func:`torchrl_safe_marl.training.config.validate`
+        once ``cfg.algo`` passed :attr:`config_class`'s checks); nothing by default."""
+        return None
 
     @property
     def teams(self) -> dict[str, dict[str, slice]]:

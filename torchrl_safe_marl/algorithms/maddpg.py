@@ -15,8 +15,10 @@ controller of the state plus a learned correction, for scenarios whose agents ha
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import torch
-from omegaconf import DictConfig
+from omegaconf import MISSING, DictConfig
 from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import unravel_key
@@ -25,6 +27,7 @@ from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.algorithms.config import AlgoConfig, at_least, known, positive, within
 from torchrl_safe_marl.envs.groups import Agents, groups_of
 from torchrl_safe_marl.envs.scripted import GoToGoalController, scripted_controller
 from torchrl_safe_marl.errors import ConfigError, config_section
@@ -41,6 +44,29 @@ from torchrl_safe_marl.objectives import (
 CRITIC_ACTIONS = ("executed", "proposed")
 
 
+@dataclass
+class ResidualGainsConfig:
+    """``algo.residual_gains`` of ``conf/algo/maddpg.yaml``: the nominal controller's PD gains."""
+
+    position: float = positive()
+    velocity: float = at_least(0)
+
+
+@dataclass
+class MADDPGConfig(AlgoConfig):
+    """``conf/algo/maddpg.yaml`` and ``iddpg.yaml``: target networks, replay, the layer's
+    transitions, residual actors."""
+
+    tau: float = within(0, 1, low_open=True)
+    others_actions: str = known("torchrl_safe_marl.objectives.maddpg:OTHERS_ACTIONS")
+    policy_reg_coef: float = MISSING
+    critic_action: str = known("torchrl_safe_marl.algorithms.maddpg:CRITIC_ACTIONS")
+    correction_penalty: float = at_least(0)
+    residual: bool = MISSING
+    residual_scale: float = positive()
+    residual_gains: ResidualGainsConfig = field(default_factory=ResidualGainsConfig)
+
+
 class MADDPG(Algorithm):
     """Off-policy actor-critic on a replay buffer (see the module docstring).
 
@@ -52,6 +78,19 @@ class MADDPG(Algorithm):
     """
 
     several_groups = True
+    config_class = MADDPGConfig
+
+    @classmethod
+    def validate(cls, cfg: DictConfig) -> None:
+        """``algo=iddpg`` trains independent learners: its critic is ``independent``.
+
+        (Residual actors need a scenario with goals: the env tells, checked when built.)
+        """
+        if cfg.algo.name == "iddpg" and cfg.critic.kind != "independent":
+            raise ConfigError(
+                f"algo=iddpg trains independent learners and needs critic=independent, "
+                f"got critic={cfg.critic.kind}"
+            )
 
     def __init__(
         self, cfg: DictConfig, env: EnvBase, safety: TensorDictModuleBase | None = None

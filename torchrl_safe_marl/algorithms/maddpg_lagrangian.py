@@ -14,13 +14,16 @@ constraints it can linearize while λ prices the remaining violations.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
-from torchrl_safe_marl.algorithms.maddpg import MADDPG, fused_adam
+from torchrl_safe_marl.algorithms.config import at_least, known, positive, within
+from torchrl_safe_marl.algorithms.maddpg import MADDPG, MADDPGConfig, fused_adam
 from torchrl_safe_marl.envs.groups import Agents
 from torchrl_safe_marl.errors import config_section
 from torchrl_safe_marl.objectives import (
@@ -31,10 +34,37 @@ from torchrl_safe_marl.objectives import (
 )
 
 
+@dataclass
+class LagrangianConfig:
+    """``algo.lagrangian`` of ``conf/algo/maddpg_lagrangian.yaml``: λ's update rule."""
+
+    rule: str = known("torchrl_safe_marl.objectives:UPDATE_RULES")
+    initial_value: float = at_least(0)
+    lr: float = positive()
+    kp: float = at_least(0)
+    ki: float = at_least(0)
+    kd: float = at_least(0)
+    ema_alpha: float = within(0, 1)
+    d_delay: int = positive(integer=True)
+    max_value: float = positive()
+
+
+@dataclass
+class MADDPGLagrangianConfig(MADDPGConfig):
+    """``conf/algo/maddpg_lagrangian.yaml``: MADDPG's keys, a cost limit and λ's rule."""
+
+    cost_limit: float = at_least(0)
+    lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
+
+
 class MADDPGLagrangian(MADDPG):
-    """MADDPG under a cost constraint by Lagrangian relaxation (see the module docstring)."""
+    """MADDPG under a cost constraint by Lagrangian relaxation (see the module docstring).
+
+    Its config agrees with every other group as MADDPG's does (:meth:`MADDPG.validate`).
+    """
 
     several_groups = False
+    config_class = MADDPGLagrangianConfig
 
     def build_loss(self, cfg: DictConfig, env: EnvBase) -> LossModule:
         with config_section("algo.lagrangian"):

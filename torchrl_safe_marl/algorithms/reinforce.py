@@ -19,9 +19,10 @@ baseline, so each loss reaches only its own network.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import MISSING, DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictModuleBase
 from torch import nn
@@ -30,14 +31,49 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TruncatedNormal, 
 from torchrl.objectives import ReinforceLoss, ValueEstimators
 
 from torchrl_safe_marl.algorithms.common import Algorithm
+from torchrl_safe_marl.algorithms.config import AlgoConfig, within
 from torchrl_safe_marl.envs.groups import Agents
+from torchrl_safe_marl.errors import ConfigError
 from torchrl_safe_marl.modules import action_bounds_from_spec
+
+
+@dataclass
+class ReinforceConfig(AlgoConfig):
+    """``conf/algo/reinforce.yaml``: on-policy, with a baseline."""
+
+    lmbda: float = within(0, 1)
+    normalize_advantage: bool = MISSING
+    loss_critic_type: str = MISSING
+    init_scale: float = MISSING
 
 
 class Reinforce(Algorithm):
     """REINFORCE (see the module docstring); its policy is its own exploration."""
 
     on_policy = True
+    config_class = ReinforceConfig
+
+    @classmethod
+    def validate(cls, cfg: DictConfig) -> None:
+        """An own-observation baseline, the policy's own sampling, no warm-up, no layer."""
+        name = cfg.algo.name
+        if cfg.critic.kind != "independent":
+            raise ConfigError(
+                f"algo={name} learns a state-value baseline on each agent's own observation "
+                f"and needs critic=independent, got critic={cfg.critic.kind}"
+            )
+        if cfg.exploration.kind != "none":
+            raise ConfigError(
+                f"algo={name} explores by sampling its stochastic policy and needs "
+                f"exploration=none, got exploration={cfg.exploration.kind}"
+            )
+        if cfg.safety.enabled:
+            raise ConfigError(f"algo={name} does not support the safety layer: use safety=off")
+        if cfg.collector.init_random_frames:
+            raise ConfigError(
+                f"algo={name} learns on-policy from its own actions only and needs "
+                f"collector.init_random_frames=0, got {cfg.collector.init_random_frames}"
+            )
 
     def __init__(
         self, cfg: DictConfig, env: EnvBase, safety: TensorDictModuleBase | None = None

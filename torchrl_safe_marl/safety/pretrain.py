@@ -235,15 +235,7 @@ def collect_transitions(
         >>> data["force_jacobian"].shape[1:]
         torch.Size([3, 3])
     """
-    if not 0.0 <= random_fraction <= 1.0:
-        raise ValueError(f"random_fraction must lie in [0, 1], got {random_fraction}")
-    if action_noise < 0:
-        raise ValueError(f"action_noise must be non-negative, got {action_noise}")
-    if policy is None and (random_fraction > 0 or action_noise > 0):
-        raise ValueError(
-            "random_fraction and action_noise mix a behaviour policy's actions: give a policy "
-            "(without one every action is random)"
-        )
+    _check_behaviour(policy, random_fraction, action_noise)
     observation_key = observation_key or (group, "observation")
     action_key = action_key or (group, "action")
     constraint_key = constraint_key or (group, "constraint")
@@ -252,17 +244,7 @@ def collect_transitions(
     force_jacobian_key = force_jacobian_key or (group, "constraint_force_jacobian")
     if policy is not None:
         policy = _MixedBehaviour(policy, env, action_key, random_fraction, action_noise)
-    num_rollouts = max(1, math.ceil(num_episodes / max(1, env.batch_size.numel())))
-    rollouts = []
-    with torch.random.fork_rng():
-        if seed is not None:
-            torch.manual_seed(seed)
-            env.set_seed(seed)
-        with torch.no_grad():
-            for _ in range(num_rollouts):
-                rollout = env.rollout(steps_per_episode, policy, break_when_any_done=False)
-                rollouts.append(rollout)
-    data = torch.cat([r.reshape(-1) for r in rollouts])  # [R·B·T]
+    data = _rollout_steps(env, num_episodes, steps_per_episode, seed, policy)  # [R·B·T]
     observation = data.get(observation_key)  # [S', N, O]
     action = data.get(action_key)  # [S', N, A]
     constraint = data.get(constraint_key)  # [S', N, K]
@@ -282,21 +264,78 @@ def collect_transitions(
         # c′_k must be the same constraint's next value: the pair may change (nearest first)
         next_partner = data.get(("next", *_as_tuple(partner_key)))
         out["valid"] = (next_partner == partner).reshape(-1, constraint.shape[-1])
-        n_actions = action.shape[-1]
-        index = partner.clamp_min(0).flatten(-2).unsqueeze(-1).expand(-1, -1, n_actions)
-        partner_action = action.gather(-2, index).view(*partner.shape, n_actions)
-        partner_action = partner_action * (partner >= 0).unsqueeze(-1)
-        out["partner_action"] = partner_action.reshape(-1, partner.shape[-1], n_actions)
-        out["has_partner"] = (partner >= 0).reshape(-1, partner.shape[-1])
-        if partner_observation:
-            n_obs = observation.shape[-1]
-            index = partner.clamp_min(0).flatten(-2).unsqueeze(-1).expand(-1, -1, n_obs)
-            partner_obs = observation.gather(-2, index).view(*partner.shape, n_obs)
-            partner_obs = partner_obs * (partner >= 0).unsqueeze(-1)  # [S', N, K, O]
-            out["partner_observation"] = partner_obs.reshape(-1, partner.shape[-1], n_obs)
+        out.update(_partner_fields(partner, observation, action, partner_observation))
     elif partner_observation:
         raise ValueError("partner_observation needs an env that writes constraint partners")
     return TensorDict(out, batch_size=[out["action"].shape[0]])
+
+
+def _check_behaviour(
+    policy: TensorDictModuleBase | None, random_fraction: float, action_noise: float
+) -> None:
+    """The behaviour arguments of :func:`collect_transitions`: a ``ValueError`` if wrong."""
+    if not 0.0 <= random_fraction <= 1.0:
+        raise ValueError(f"random_fraction must lie in [0, 1], got {random_fraction}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be non-negative, got {action_noise}")
+    if policy is None and (random_fraction > 0 or action_noise > 0):
+        raise ValueError(
+            "random_fraction and action_noise mix a behaviour policy's actions: give a policy "
+            "(without one every action is random)"
+        )
+
+
+def _rollout_steps(
+    env: EnvBase,
+    num_episodes: int,
+    steps_per_episode: int,
+    seed: int | None,
+    policy: TensorDictModuleBase | None,
+) -> TensorDictBase:
+    """Enough rollouts for ``num_episodes``, every step flat, ``[R·B·T]``; the global
+    torch RNG is left as it was."""
+    num_rollouts = max(1, math.ceil(num_episodes / max(1, env.batch_size.numel())))
+    rollouts = []
+    with torch.random.fork_rng():
+        if seed is not None:
+            torch.manual_seed(seed)
+            env.set_seed(seed)
+        with torch.no_grad():
+            for _ in range(num_rollouts):
+                rollout = env.rollout(steps_per_episode, policy, break_when_any_done=False)
+                rollouts.append(rollout)
+    return torch.cat([r.reshape(-1) for r in rollouts])
+
+
+def _of_partners(values: torch.Tensor, partner: torch.Tensor) -> torch.Tensor:
+    """Each constraint's partner's ``values`` ``[S', N, K, F]`` (zero where none), from
+    the agents' ``values`` ``[S', N, F]`` and the partner indices ``[S', N, K]``."""
+    size = values.shape[-1]
+    index = partner.clamp_min(0).flatten(-2).unsqueeze(-1).expand(-1, -1, size)
+    of_partners = values.gather(-2, index).view(*partner.shape, size)
+    return of_partners * (partner >= 0).unsqueeze(-1)
+
+
+def _partner_fields(
+    partner: torch.Tensor,
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    partner_observation: bool,
+) -> dict[str, torch.Tensor]:
+    """The flat ``partner_action`` ``[S, K, A]``, ``has_partner`` ``[S, K]`` and, if asked,
+    ``partner_observation`` ``[S, K, O]`` of :func:`collect_transitions`."""
+    n_constraints = partner.shape[-1]
+    fields = {
+        "partner_action": _of_partners(action, partner).reshape(
+            -1, n_constraints, action.shape[-1]
+        ),
+        "has_partner": (partner >= 0).reshape(-1, n_constraints),
+    }
+    if partner_observation:
+        fields["partner_observation"] = _of_partners(observation, partner).reshape(
+            -1, n_constraints, observation.shape[-1]
+        )
+    return fields
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -500,6 +539,61 @@ def fit_constraint_model(
             action_noise=action_noise,
             partner_observation=partner_observation,
         )
+    coupled = _coupling(data, coupled, partner_observation)
+    generator = torch.Generator().manual_seed(seed)
+    heldout, train = _split(data, holdout, generator)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model = LearnedConstraintModel(
+            data["observation"].shape[-1],
+            data["action"].shape[-1],
+            data["constraint"].shape[-1],
+            hidden=hidden,
+            activation=activation,
+            action_input=action_input,
+            coupled=coupled,
+            partner_observation=partner_observation,
+            group=group,
+        )
+    squared_errors = _squared_errors(model, coupled, partner_observation, near_weight)
+    history, reach = _fit(
+        model, train, squared_errors, near_weight, lr, epochs, batch_size, generator
+    )
+    report = evaluate_constraint_model(model, heldout, actuator=actuator, reach=reach)
+    report.train_loss = history
+    report.num_train = train.shape[0]
+    return model, report
+
+
+def _fit(
+    model: LearnedConstraintModel,
+    train: TensorDictBase,
+    squared_errors: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
+    near_weight: float,
+    lr: float,
+    epochs: int,
+    batch_size: int,
+    generator: torch.Generator,
+) -> tuple[list[float], torch.Tensor]:
+    """Standardise ``model``'s observations on ``train`` and fit it there with Adam, the
+    transitions that can bind weighted ``near_weight``; the mean loss of each epoch and
+    ``reach_k`` ``[K]`` of the training transitions."""
+    observation = train["observation"].float()
+    model.set_normalization(observation.mean(0), observation.std(0))
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    tensors = {key: value.float() for key, value in train.items()}  # plain tensors: fast
+    train_change = tensors["next_constraint"] - tensors["constraint"]
+    reach = _reach(train_change, _weights(tensors, train_change))  # [K]
+    if near_weight != 1.0:
+        tensors["near"] = _can_bind(tensors["constraint"], reach).float()
+    with _one_thread():  # tiny batches: intra-op threads only add synchronisation
+        history = _train(model, optimizer, tensors, squared_errors, epochs, batch_size, generator)
+    return history, reach
+
+
+def _coupling(data: TensorDictBase, coupled: bool | None, partner_observation: bool) -> bool:
+    """Whether to fit the pair model (by default where ``data`` hold partners'
+    actions); a ``ValueError`` where ``data`` lack what the fit asks for."""
     if partner_observation and "partner_observation" not in data:
         raise ValueError(
             "partner_observation=True needs data collected with partner_observation=True"
@@ -508,32 +602,25 @@ def fit_constraint_model(
         coupled = "partner_action" in data
     if coupled and "partner_action" not in data:
         raise ValueError("coupled=True needs the partner's action: the env writes no partners")
-    generator = torch.Generator().manual_seed(seed)
+    return bool(coupled)
+
+
+def _split(
+    data: TensorDictBase, holdout: float, generator: torch.Generator
+) -> tuple[TensorDictBase, TensorDictBase]:
+    """A random ``holdout`` share of ``data`` (at least one transition) and the rest."""
     order = torch.randperm(data.shape[0], generator=generator)
     num_heldout = max(1, int(round(holdout * data.shape[0])))
     heldout, train = data[order[:num_heldout]], data[order[num_heldout:]]
     if train.shape[0] == 0:
         raise ValueError(f"not enough transitions ({data.shape[0]}) to hold {holdout:.0%} out")
+    return heldout, train
 
-    obs_dim = data["observation"].shape[-1]
-    n_actions = data["action"].shape[-1]
-    n_constraints = data["constraint"].shape[-1]
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        model = LearnedConstraintModel(
-            obs_dim,
-            n_actions,
-            n_constraints,
-            hidden=hidden,
-            activation=activation,
-            action_input=action_input,
-            coupled=bool(coupled),
-            partner_observation=partner_observation,
-            group=group,
-        )
-    observation = train["observation"].float()
-    model.set_normalization(observation.mean(0), observation.std(0))
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+
+def _squared_errors(
+    model: LearnedConstraintModel, coupled: bool, partner_observation: bool, near_weight: float
+) -> Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]:
+    """The loss terms of a minibatch for :func:`_train`."""
 
     def squared_errors(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Squared linearization errors ``[s, K]`` and their weights (0: invalid)."""
@@ -551,17 +638,7 @@ def fit_constraint_model(
             weight = weight * (1.0 + (near_weight - 1.0) * batch["near"])
         return error, weight
 
-    tensors = {key: value.float() for key, value in train.items()}  # plain tensors: fast
-    train_change = tensors["next_constraint"] - tensors["constraint"]
-    reach = _reach(train_change, _weights(tensors, train_change))  # [K]
-    if near_weight != 1.0:
-        tensors["near"] = _can_bind(tensors["constraint"], reach).float()
-    with _one_thread():  # tiny batches: intra-op threads only add synchronisation
-        history = _train(model, optimizer, tensors, squared_errors, epochs, batch_size, generator)
-    report = evaluate_constraint_model(model, heldout, actuator=actuator, reach=reach)
-    report.train_loss = history
-    report.num_train = train.shape[0]
-    return model, report
+    return squared_errors
 
 
 def evaluate_constraint_model(
@@ -624,20 +701,9 @@ def evaluate_constraint_model(
         near = weight * _can_bind(constraint, reach).to(weight.dtype)
         mse = _masked_mean(error, weight)
         r2_next = 1.0 - mse / _masked_variance(next_constraint, weight)
-        analytic = analytic_near = jacobian_r2 = jacobian_r2_near = None
-        reference = _analytic(heldout, coupled, actuator)
-        if reference is not None:
-            prediction, jacobian = reference
-            analytic_error = (next_constraint - prediction).square()
-            analytic = _r2(analytic_error, change, weight)
-            analytic_near = _r2(analytic_error, change, near)
-            _, learned = model.linearize(
-                heldout["observation"], heldout["action"], partner_observation
-            )
-            binds = weight * (constraint + jacobian.abs().sum(-1) > 0).to(weight.dtype)
-            jacobian_r2, jacobian_r2_near = (
-                _jacobian_r2(learned, jacobian, w).tolist() for w in (weight, binds)
-            )
+        analytic, analytic_near, jacobian_r2, jacobian_r2_near = _analytic_scores(
+            model, heldout, actuator, weight, near, partner_observation
+        )
     return FitReport(
         heldout_mse=mse.tolist(),
         heldout_r2=r2_next.tolist(),
@@ -654,3 +720,31 @@ def evaluate_constraint_model(
         action_input=cfg.action_input,
         partner_observation=cfg.partner_observation,
     )
+
+
+def _analytic_scores(
+    model: LearnedConstraintModel,
+    heldout: dict[str, torch.Tensor],
+    actuator: Actuator | None,
+    weight: torch.Tensor,
+    near: torch.Tensor,
+    partner_observation: torch.Tensor | None,
+) -> tuple[list[float] | None, ...]:
+    """:class:`FitReport`'s ``analytic_r2_change``, ``analytic_r2_change_near``,
+    ``jacobian_r2`` and ``jacobian_r2_near`` (``None`` without the env's first-order
+    model), over the transitions of weights ``weight`` and ``near`` ``[S, K]``."""
+    reference = _analytic(heldout, model.config.coupled, actuator)
+    if reference is None:
+        return None, None, None, None
+    constraint, next_constraint = heldout["constraint"], heldout["next_constraint"]
+    change = next_constraint - constraint
+    prediction, jacobian = reference
+    analytic_error = (next_constraint - prediction).square()
+    analytic = _r2(analytic_error, change, weight)
+    analytic_near = _r2(analytic_error, change, near)
+    _, learned = model.linearize(heldout["observation"], heldout["action"], partner_observation)
+    binds = weight * (constraint + jacobian.abs().sum(-1) > 0).to(weight.dtype)
+    jacobian_r2, jacobian_r2_near = (
+        _jacobian_r2(learned, jacobian, w).tolist() for w in (weight, binds)
+    )
+    return analytic, analytic_near, jacobian_r2, jacobian_r2_near

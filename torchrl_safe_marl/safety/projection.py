@@ -335,6 +335,69 @@ def joint_projection(
         tensor([[[ 0.5000,  0.0000],
                  [-0.5000,  0.0000]]])
     """
+    partner, partner_jacobian = _checked_joint_arguments(
+        action, constraint, jacobian, partner, partner_jacobian
+    )
+    offset = _offsets(constraint, threshold)  # [*, N, K]
+    low_t, high_t = _bounds(low, high, action)
+    matrix = joint_constraint_matrix(jacobian, partner, partner_jacobian)  # [*, NK, NA]
+    return _solve_joint(action, matrix, offset, low_t, high_t, rho if soft else None, tol, max_iter)
+
+
+def _solve_joint(
+    action: Tensor,
+    matrix: Tensor,
+    offset: Tensor,
+    low: Tensor,
+    high: Tensor,
+    rho: float | None,
+    tol: float,
+    max_iter: int,
+) -> ProjectionResult:
+    """:func:`joint_projection`'s QP, one an environment, and its result: ``action``
+    ``[*, N, A]``, the joint rows ``matrix`` ``[*, NK, NA]``, ``offset`` ``[*, N, K]`` and the
+    bounds ``low``, ``high`` ``[*, N, A]``; ``rho`` the slack penalty (``None``: hard)."""
+    *lead, n_agents, n_actions = action.shape
+    n_constraints = offset.shape[-1]
+    expected_c = (*lead, n_agents, n_constraints)
+    n_envs = math.prod(lead)
+    flat_matrix = matrix.reshape(
+        n_envs, n_agents * n_constraints, n_agents * n_actions
+    )  # [E, NK, NA]
+    x, lam, residual, iterations = solve_box_qp(
+        action.reshape(n_envs, n_agents * n_actions),
+        flat_matrix,
+        offset.reshape(n_envs, n_agents * n_constraints),
+        low.reshape(n_envs, n_agents * n_actions),
+        high.reshape(n_envs, n_agents * n_actions),
+        rho=rho,
+        tol=tol,
+        max_iter=max_iter,
+    )
+    safe_action = x.reshape(action.shape)
+    excess = _times(flat_matrix, x).reshape(expected_c) - offset
+    violation = (
+        torch.relu(excess).amax(-1) if n_constraints else excess.new_zeros(excess.shape[:-1])
+    )
+    return ProjectionResult(
+        action=safe_action,
+        multipliers=lam.reshape(expected_c),
+        violation=violation,
+        feasible=violation <= tol,
+        residual=residual.reshape(*lead, 1).expand(*lead, n_agents),
+        iterations=iterations,
+    )
+
+
+def _checked_joint_arguments(
+    action: Tensor,
+    constraint: Tensor,
+    jacobian: Tensor,
+    partner: Tensor,
+    partner_jacobian: Tensor | None,
+) -> tuple[Tensor, Tensor]:
+    """The arguments of :func:`joint_projection` checked (a ``ValueError`` naming what is
+    wrong): ``partner`` as ``long`` and the partner jacobian (``-jacobian`` for ``None``)."""
     _check_no_nan("action", action)
     _check_no_nan("constraint", constraint, allow_inf=True)
     _check_no_nan("jacobian", jacobian)
@@ -370,40 +433,11 @@ def joint_projection(
     if (partner == own_index).any():
         raise ValueError("partner[..., i, k] == i: a constraint cannot couple an agent to itself")
     if partner_jacobian is None:
-        partner_jacobian = -jacobian
-    else:
-        _check_no_nan("partner_jacobian", partner_jacobian)
-        if tuple(partner_jacobian.shape) != expected_g:
-            raise ValueError(
-                f"partner_jacobian has shape {tuple(partner_jacobian.shape)}, expected "
-                f"[*, N, K, A] = {expected_g}"
-            )
-    offset = _offsets(constraint, threshold)  # [*, N, K]
-    low_t, high_t = _bounds(low, high, action)
-    n_envs = math.prod(lead)
-    flat_matrix = joint_constraint_matrix(jacobian, partner, partner_jacobian).reshape(
-        n_envs, n_agents * n_constraints, n_agents * n_actions
-    )  # [E, NK, NA]
-    x, lam, residual, iterations = solve_box_qp(
-        action.reshape(n_envs, n_agents * n_actions),
-        flat_matrix,
-        offset.reshape(n_envs, n_agents * n_constraints),
-        low_t.reshape(n_envs, n_agents * n_actions),
-        high_t.reshape(n_envs, n_agents * n_actions),
-        rho=rho if soft else None,
-        tol=tol,
-        max_iter=max_iter,
-    )
-    safe_action = x.reshape(action.shape)
-    excess = _times(flat_matrix, x).reshape(expected_c) - offset
-    violation = (
-        torch.relu(excess).amax(-1) if n_constraints else excess.new_zeros(excess.shape[:-1])
-    )
-    return ProjectionResult(
-        action=safe_action,
-        multipliers=lam.reshape(expected_c),
-        violation=violation,
-        feasible=violation <= tol,
-        residual=residual.reshape(*lead, 1).expand(*lead, n_agents),
-        iterations=iterations,
-    )
+        return partner, -jacobian
+    _check_no_nan("partner_jacobian", partner_jacobian)
+    if tuple(partner_jacobian.shape) != expected_g:
+        raise ValueError(
+            f"partner_jacobian has shape {tuple(partner_jacobian.shape)}, expected "
+            f"[*, N, K, A] = {expected_g}"
+        )
+    return partner, partner_jacobian

@@ -1,7 +1,10 @@
 """Early checks of a composed training config, each error naming the bad key.
 
 A group's own values are typed and checked by its schema (:mod:`torchrl_safe_marl.schema`);
-:func:`validate` adds the checks of values that must agree across groups. The registries of
+:func:`validate` adds the checks of values that must agree across groups: those of one
+algorithm are its class's ``validate`` (read through ``ALGORITHMS``: REINFORCE's critic,
+exploration, safety layer and warm-up, ``algo=iddpg``'s critic), those here every run's
+(the KNN critic's ``k``, the batch of whole steps). The registries of
 the names the schema checks live with their code (``algo.name``: ``algorithms.ALGORITHMS``,
 ``env.scenario``: ``envs.SCENARIOS``, ``critic.kind``: ``modules.CRITIC_KINDS``, ...);
 those of the training app's own options (``collector.kind``, ``logger.backend``,
@@ -21,16 +24,11 @@ def validate(cfg: DictConfig) -> None:
 
     Each group's own values are checked against its schema (:func:`torchrl_safe_marl.schema.problems`:
     registry names, ranges); the checks here are those of values that must agree across
-    groups.
+    groups (those of one algorithm: its class's ``validate``).
     """
     for problem in schema.problems(cfg):
         raise ConfigError(problem)
-    if _on_policy(cfg):
-        _validate_on_policy(cfg)
-    elif cfg.algo.name == "iddpg" and cfg.critic.kind != "independent":
-        raise ConfigError(
-            f"algo=iddpg trains independent learners and needs critic=independent, got critic={cfg.critic.kind}"
-        )
+    _algorithm(cfg).validate(cfg)
     if cfg.critic.kind == "knn":
         n_agents = cfg.env.get("n_agents")
         if n_agents is not None and not 1 <= cfg.critic.k < n_agents:
@@ -40,9 +38,14 @@ def validate(cfg: DictConfig) -> None:
     _validate_frames_per_batch(cfg)
 
 
+def _algorithm(cfg: DictConfig) -> type:
+    """The class of ``algo.name`` in ``ALGORITHMS`` (the schema checked the name)."""
+    return schema.registry(schema.ALGORITHMS)[cfg.algo.name]
+
+
 def _on_policy(cfg: DictConfig) -> bool:
     """Whether ``algo.name``'s algorithm learns from the batch it collects (REINFORCE)."""
-    return schema.registry(schema.ALGORITHMS)[cfg.algo.name].on_policy
+    return _algorithm(cfg).on_policy
 
 
 def _validate_frames_per_batch(cfg: DictConfig) -> None:
@@ -59,26 +62,4 @@ def _validate_frames_per_batch(cfg: DictConfig) -> None:
         raise ConfigError(
             f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
             f"{what}"
-        )
-
-
-def _validate_on_policy(cfg: DictConfig) -> None:
-    """REINFORCE: own-observation baseline, the policy's own sampling, no warm-up."""
-    name = cfg.algo.name
-    if cfg.critic.kind != "independent":
-        raise ConfigError(
-            f"algo={name} learns a state-value baseline on each agent's own observation and "
-            f"needs critic=independent, got critic={cfg.critic.kind}"
-        )
-    if cfg.exploration.kind != "none":
-        raise ConfigError(
-            f"algo={name} explores by sampling its stochastic policy and needs exploration=none, "
-            f"got exploration={cfg.exploration.kind}"
-        )
-    if cfg.safety.enabled:
-        raise ConfigError(f"algo={name} does not support the safety layer: use safety=off")
-    if cfg.collector.init_random_frames:
-        raise ConfigError(
-            f"algo={name} learns on-policy from its own actions only and needs "
-            f"collector.init_random_frames=0, got {cfg.collector.init_random_frames}"
         )

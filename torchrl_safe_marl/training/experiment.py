@@ -43,6 +43,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.data import TensorDictReplayBuffer
+from torchrl.record.loggers import Logger
 
 from torchrl_safe_marl.algorithms import ALGORITHMS, Algorithm
 from torchrl_safe_marl.envs.groups import base_env, groups_of
@@ -271,7 +272,9 @@ class Experiment:
         run: dict[str, Any] = {"rng": rng_state()}
         if self._collector is not None and self.cfg.collector.kind == "sync":
             envs["train"] = base_env(self.env).simulator.get_state()
-            carrier = getattr(self._collector, "_carrier", None)  # TorchRL's current step
+            # TorchRL's current step: the collector's state_dict leaves it out (its
+            # load_state_dict starts a fresh trajectory), so only the private carrier has it
+            carrier = getattr(self._collector, "_carrier", None)
             if carrier is not None:
                 run["carrier"] = carrier.to_dict()
         run["envs"] = to_data(envs)
@@ -328,7 +331,10 @@ class Experiment:
         content = saved.get("_storage", {}).get("_storage")
         if not storage.initialized and isinstance(content, dict) and content:
             frames = TensorDict().load_state_dict(content, strict=False)
-            storage._init(frames[0])  # what a first extend allocates (a failure: one line)
+            # a first write allocates the storage where buffer.storage says (a failure: one
+            # line); load_state_dict alone would allocate a plain TensorDict of the saved
+            # tensors instead. The frame written is overwritten by the load.
+            storage.set(0, frames[0], set_cursor=False)
         self.buffer.load_state_dict(saved)
 
     def _restore_run(self, run: dict[str, Any]) -> None:
@@ -338,7 +344,7 @@ class Experiment:
             base_env(self.eval_env).simulator.set_state(envs["eval"])
         if "train" in envs and self.cfg.collector.kind == "sync":
             base_env(self.env).simulator.set_state(envs["train"])
-            carrier = getattr(self._collector, "_carrier", None)
+            carrier = getattr(self._collector, "_carrier", None)  # see state_dict
             if carrier is not None and "carrier" in run:
                 saved = TensorDict(
                     run["carrier"], batch_size=carrier.batch_size, device=carrier.device
@@ -376,6 +382,27 @@ class Experiment:
 
     # ----------------------------------------------------------------- the loop
 
+    def _report_fit(self, logger: Logger | None) -> None:
+        """The constraint model's held-out fit, printed and logged, when one was fitted."""
+        if self.fit is not None:
+            print(
+                "constraint model fit (held-out R² per constraint):",
+                [round(r, 3) for r in self.fit.heldout_r2],
+            )
+            for k, (mse, r2) in enumerate(zip(self.fit.heldout_mse, self.fit.heldout_r2)):
+                log_scalars(logger, "safety_fit", {f"mse_{k}": mse, f"r2_{k}": r2}, 0)
+
+    def _evaluate_and_report(self) -> dict[str, float]:
+        """An evaluation (an allocation failure: one line), told to the callbacks."""
+        cfg = self.cfg
+        with allocation_errors(
+            f"evaluating (eval.episodes={cfg.eval.episodes}, env.max_steps={cfg.env.max_steps})"
+        ):
+            stats = self.evaluate()
+        for callback in self.callbacks:
+            callback.on_evaluation_end(self, stats)
+        return stats
+
     def run(self) -> dict[str, float]:
         """Train to ``collector.total_frames``, logging, evaluating and checkpointing; the
         final evaluation metrics.
@@ -389,27 +416,11 @@ class Experiment:
         """
         cfg, groups = self.cfg, self.algorithm.teams
         logger = build_logger(cfg, self.run_dir)
-        if self.fit is not None:
-            print(
-                "constraint model fit (held-out R² per constraint):",
-                [round(r, 3) for r in self.fit.heldout_r2],
-            )
-            for k, (mse, r2) in enumerate(zip(self.fit.heldout_mse, self.fit.heldout_r2)):
-                log_scalars(logger, "safety_fit", {f"mse_{k}": mse, f"r2_{k}": r2}, 0)
-
-        def evaluate_and_report() -> dict[str, float]:
-            with allocation_errors(
-                f"evaluating (eval.episodes={cfg.eval.episodes}, env.max_steps={cfg.env.max_steps})"
-            ):
-                stats = self.evaluate()
-            for callback in self.callbacks:
-                callback.on_evaluation_end(self, stats)
-            return stats
-
+        self._report_fit(logger)
         schedule = self._schedule = PeriodicEvaluation(
             cfg,
             self.counters["frames"],
-            evaluate_and_report,
+            self._evaluate_and_report,
             self.checkpoint,
             logger,
             state=self._resumed_schedule,

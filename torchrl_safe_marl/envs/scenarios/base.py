@@ -64,6 +64,57 @@ class Constraints:
     partner: np.ndarray
     force_jacobian: np.ndarray | None = None
 
+    @classmethod
+    def cat(cls, *terms: Constraints) -> Constraints:
+        """The constraints of ``terms`` side by side along ``K``, in the order given.
+
+        Values and partners ``[B, N, K_i]``, jacobians ``[B, N, K_i, A]`` and force
+        jacobians ``[B, N, K_i, D]`` are joined on their ``K`` axis. A jacobian (or force
+        jacobian) is ``None`` in the result where it is ``None`` in every term.
+
+        Raises:
+            ValueError: for no terms, for a jacobian that some terms have and others
+                do not, or for arrays whose shapes differ elsewhere than in ``K``
+                (naming the shapes).
+
+        Examples:
+            >>> agents = Constraints(np.zeros((2, 3, 2)), None, np.zeros((2, 3, 2), int))
+            >>> floor = Constraints(np.ones((2, 3, 1)), None, np.full((2, 3, 1), -1))
+            >>> joined = Constraints.cat(agents, floor)
+            >>> joined.value.shape, joined.jacobian, joined.partner[0, 0].tolist()
+            ((2, 3, 3), None, [0, 0, -1])
+        """
+        if not terms:
+            raise ValueError("Constraints.cat needs at least one term")
+        if len(terms) == 1:
+            return terms[0]
+
+        def joined(field: str, ndim: int) -> np.ndarray | None:
+            parts = [getattr(term, field) for term in terms]
+            present = [part is not None for part in parts]
+            if not any(present):
+                return None
+            if not all(present):
+                raise ValueError(
+                    f"Constraints.cat: {field} is None in some terms only "
+                    f"(present: {present}); give it in all terms or in none"
+                )
+            shapes = [np.shape(part) for part in parts]
+            rest = {shape[:2] + shape[3:] for shape in shapes}  # all but K
+            if any(len(shape) != ndim for shape in shapes) or len(rest) > 1:
+                raise ValueError(
+                    f"Constraints.cat: the {field} shapes {shapes} do not join along K "
+                    f"(axis 2 of [B, N, K{', A' if ndim == 4 else ''}])"
+                )
+            return np.concatenate(parts, axis=2)
+
+        return cls(
+            value=joined("value", 3),
+            jacobian=joined("jacobian", 4),
+            partner=joined("partner", 3),
+            force_jacobian=joined("force_jacobian", 4),
+        )
+
 
 class Scenario(ABC):
     """Base class of the particle-world tasks.
@@ -206,11 +257,23 @@ class Scenario(ABC):
         return f"n_agents={self.n_agents}"
 
 
-class AdversariesFirst:
-    """Agent order of mpe2's games: the ``n_adversaries`` adversaries, then the good agents."""
+@dataclass(frozen=True)
+class Teams:
+    """Agent order of mpe2's games, a part of the scenarios with two teams: the
+    ``n_adversaries`` adversaries, then the ``n_good`` good agents.
+
+    Examples:
+        >>> teams = Teams(n_adversaries=2, n_good=1)
+        >>> teams.adversaries, teams.good_agents, teams.is_adversary.tolist()
+        (slice(0, 2, None), slice(2, 3, None), [True, True, False])
+    """
 
     n_adversaries: int
-    n_agents: int
+    n_good: int
+
+    @property
+    def n_agents(self) -> int:
+        return self.n_adversaries + self.n_good
 
     @property
     def adversaries(self) -> slice:
@@ -221,6 +284,36 @@ class AdversariesFirst:
     def good_agents(self) -> slice:
         """Agent indices of the good agents."""
         return slice(self.n_adversaries, self.n_agents)
+
+    @property
+    def is_adversary(self) -> np.ndarray:
+        """Whether each agent is an adversary, ``[N]`` bool."""
+        return np.arange(self.n_agents) < self.n_adversaries
+
+    @property
+    def team_mates(self) -> np.ndarray:
+        """Whether agents ``i`` and ``j`` are of one team, ``[N, N]`` bool."""
+        is_adversary = self.is_adversary
+        return is_adversary[:, None] == is_adversary[None, :]
+
+
+def part_attribute(part: str, name: str) -> property:
+    """A read-only attribute of a scenario that is ``name`` of the part it holds as
+    ``part``: what the package reads of a scenario (``scenario.n_obstacles``) stays
+    where it was while the part holds it.
+
+    Examples:
+        >>> class Holder:
+        ...     teams = Teams(2, 1)
+        ...     n_good = part_attribute("teams", "n_good")
+        >>> Holder().n_good
+        1
+    """
+
+    def get(scenario: object) -> object:
+        return getattr(getattr(scenario, part), name)
+
+    return property(get, doc=f"``{part}.{name}`` (the part's).")
 
 
 def non_negative(name: str, value: float) -> float:

@@ -45,19 +45,25 @@ import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import (
     Constraints,
+    Scenario,
     every_agent,
     non_negative,
     other_agents,
+    part_attribute,
 )
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.world import World
 
 
-class Formation(ObstacleField):
+class Formation(Scenario):
     """Form a randomly drawn shape, avoiding each other, obstacles and the boundary.
+
+    Its obstacles are an :class:`.ObstacleField` part, its constraints a
+    :class:`.CollisionConstraints` part.
 
     The scenario keeps the shape of each world (``shape``, ``edges``,
     ``target_length``) as its own state, so one instance drives one world.
@@ -91,6 +97,12 @@ class Formation(ObstacleField):
     """
 
     name = "formation"
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
 
     def __init__(
         self,
@@ -112,7 +124,7 @@ class Formation(ObstacleField):
         super().__init__(n_agents)
         if self.n_agents < 2:
             raise ValueError(f"a formation needs at least 2 agents, got {n_agents}")
-        self._init_obstacles(n_obstacles, obstacle_size)
+        self.obstacles = ObstacleField(n_obstacles, obstacle_size, first=self.n_agents)
         if boundary is not None and boundary <= agent_size:
             raise ValueError(f"boundary={boundary} must exceed agent_size={agent_size}")
         if not 0.0 <= edge_prob <= 1.0:
@@ -124,8 +136,12 @@ class Formation(ObstacleField):
         self.agent_penalty = float(agent_penalty)
         self.obstacle_penalty = float(obstacle_penalty)
         self.collision_penalty = non_negative("collision_penalty", collision_penalty)
-        self._init_neighbour_constraints(
-            n_constraint_agents, n_constraint_obstacles, constraint_margin
+        self.collision = CollisionConstraints(
+            n_constraint_agents,
+            n_constraint_obstacles,
+            constraint_margin,
+            agent_partners=self.n_agents - 1,
+            n_obstacles=self.n_obstacles,
         )
         self.tolerance = float(tolerance)
         self._others = other_agents(self.n_agents)  # [N, N-1]
@@ -139,7 +155,7 @@ class Formation(ObstacleField):
         return 1.0 if self.boundary is None else self.boundary
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entity_spec(self.agent_size)
+        spec = self.obstacles.entity_spec(self.n_agents, self.agent_size)
         self.shape = np.zeros((num_envs, self.n_agents, self.dim_p))
         self.edges = np.zeros((num_envs, self.n_agents, self.n_agents), dtype=bool)
         self.target_length = np.zeros((num_envs, self.n_agents, self.n_agents))
@@ -151,7 +167,7 @@ class Formation(ObstacleField):
         agents = place_apart(
             rng, num_reset, self.n_agents, -reach, reach, dim_p, 2.0 * self.agent_size
         )
-        obstacles = self.place_obstacles(
+        obstacles = self.obstacles.place(
             rng, -0.9 * self.arena, 0.9 * self.arena, self.agent_size, avoid=agents
         )
         world.pos[env_ids] = np.concatenate([agents, obstacles], axis=1)
@@ -199,6 +215,10 @@ class Formation(ObstacleField):
         """Number of other agents each agent overlaps, ``[B, N]``."""
         agents = slice(0, self.n_agents)
         return world.memo("agent_collisions", lambda: overlap_counts(world, agents))
+
+    def obstacle_collisions(self, world: World) -> np.ndarray:
+        """Number of obstacles each agent overlaps, ``[B, N]``."""
+        return self.obstacles.collisions(world)
 
     def collisions(self, world: World) -> np.ndarray:
         return world.memo(
@@ -251,7 +271,9 @@ class Formation(ObstacleField):
         return reward
 
     def constraints(self, world: World) -> Constraints:
-        return self.neighbour_constraints(world, self.force_gain(world), boundary=self.boundary)
+        return self.collision.constraints(
+            world, self.force_gain(world), obstacle_idx=self.obstacle_idx, boundary=self.boundary
+        )
 
     def formed(self, world: World) -> np.ndarray:
         """Whether every edge is within ``tolerance`` of its length, ``[B]``."""
@@ -267,6 +289,9 @@ class Formation(ObstacleField):
         if self.boundary is not None:
             info["out_of_bounds"] = self.out_of_bounds(world).astype(np.float64)
         return info
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.obstacles.paint(super().entity_colors(world))
 
     def extra_repr(self) -> str:
         return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, boundary={self.boundary}"

@@ -39,10 +39,13 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
     entity_layout,
     every_agent,
     non_negative,
     other_agents,
+    part_attribute,
 )
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
 from torchrl_safe_marl.envs.scenarios.local_observation import (
@@ -51,7 +54,7 @@ from torchrl_safe_marl.envs.scenarios.local_observation import (
     pairwise_distances,
     without_self,
 )
-from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.scenarios.observation_layout import ObservationLayout
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
@@ -59,8 +62,9 @@ from torchrl_safe_marl.envs.world import World
 CAPTURE_RADIUS = 0.1  # mpe2 simple_spread Scenario.CAPTURE_RADIUS
 
 
-class Navigation(NeighbourConstraints):
-    """Cooperative navigation (simple spread).
+class Navigation(Scenario):
+    """Cooperative navigation (simple spread); its constraints a
+    :class:`.CollisionConstraints` part.
 
     Args:
         n_agents: number of agents ``N`` (and of landmarks unless given).
@@ -103,6 +107,9 @@ class Navigation(NeighbourConstraints):
     """
 
     name = "navigation"
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
 
     def __init__(
         self,
@@ -128,7 +135,9 @@ class Navigation(NeighbourConstraints):
         self.local_ratio = float(local_ratio)
         self.collision_penalty = non_negative("collision_penalty", collision_penalty)
         self.agent_size = float(agent_size)
-        self._init_neighbour_constraints(n_constraint_agents, None, constraint_margin)
+        self.collision = CollisionConstraints(
+            n_constraint_agents, None, constraint_margin, agent_partners=self.n_agents - 1
+        )
         self.include_comm = include_comm
         self.terminate_on_success = terminate_on_success
         self.spawn_apart = spawn_apart
@@ -185,6 +194,9 @@ class Navigation(NeighbourConstraints):
 
     def collisions(self, world: World) -> np.ndarray:
         return self.agent_collisions(world)
+
+    def constraints(self, world: World) -> Constraints:
+        return self.collision.constraints(world, self.force_gain(world))
 
     def observation(self, world: World) -> np.ndarray:
         """mpe2 ``simple_spread`` ``Scenario.observation``, for every agent at once."""

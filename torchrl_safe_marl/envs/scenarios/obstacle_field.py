@@ -1,88 +1,84 @@
 """A field of static obstacles, the part that the obstacle scenarios share, written once.
 
-The obstacles of every scenario are ``M`` static, colliding discs of one radius, the
-last entities of the world (:func:`.base.entity_layout`: agents, then marks such as
-landmarks or targets, then obstacles). Each obstacle scenario (obstacles, formation,
-tag, uav, unicycle) used to repeat their parameters (``n_obstacles``,
-``obstacle_size``, ``n_constraint_obstacles``) and checks, their entity indices, their
-placement clear of the other entities, their collision count and their colour;
-:class:`ObstacleField` holds them once, so that the error messages, the random draws
-(one :func:`.placement.place_apart` call, after the other entities are drawn) and the
-constraints are the same in every scenario.
+The obstacles of every scenario are ``M`` static, colliding discs of one radius, after
+the agents and the marks (landmarks, targets) of the world (:func:`.base.entity_layout`:
+agents, then marks, then obstacles). Each obstacle scenario (obstacles, formation, tag,
+world_comm, swarm, uav, unicycle) used to repeat their parameters (``n_obstacles``,
+``obstacle_size``) and checks, their entity indices, their placement clear of the other
+entities, their collision count and their colour; an :class:`ObstacleField` part, which
+each of them holds, keeps them once, so that the error messages, the random draws (one
+:func:`.placement.place_apart` call, after the other entities are drawn) and the
+collision counts are the same in every scenario.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import ClassVar
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, entity_layout
+from torchrl_safe_marl.envs.scenarios.base import entity_layout
 from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
-from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import EntitySpec, World
 
 OBSTACLE_COLOR = (0.1, 0.1, 0.1)
 
 
-class ObstacleField(NeighbourConstraints):
-    """A scenario with ``M`` static obstacles after its agents and marks.
+class ObstacleField:
+    """``M`` static obstacles of one radius, entities ``first .. first + M − 1``.
 
-    A subclass calls :meth:`_init_obstacles` from its ``__init__`` before
-    :meth:`~.NeighbourConstraints._init_neighbour_constraints`, which then checks
-    ``n_constraint_obstacles`` against ``M`` (a subclass of a scenario that set its
-    agent constraints already, :class:`.Obstacles` of :class:`.Navigation`, calls
-    :meth:`~.NeighbourConstraints._init_obstacle_constraints` instead). It sets
-    :attr:`n_marks` where it has marks between the agents and the obstacles, builds
-    its entities with :meth:`entity_spec` and draws the obstacles with
-    :meth:`place_obstacles`; its constraints, collision count and colours include the
-    obstacles.
+    Args:
+        n_obstacles: number of obstacles ``M``.
+        obstacle_size: obstacle radius.
+        first: entity index of the first obstacle (the agents and marks before it).
+        color: RGB colour of the obstacles.
+
+    Raises:
+        ValueError: if ``n_obstacles`` is negative.
+
+    Examples:
+        >>> ObstacleField(2, 0.2, first=5).idx
+        array([5, 6])
     """
 
-    obstacle_color: ClassVar[tuple[float, float, float]] = OBSTACLE_COLOR
-    obstacle_size: float
-
-    def _init_obstacles(self, n_obstacles: int, obstacle_size: float) -> None:
-        """Check and set the obstacle count ``M`` and radius.
-
-        Raises:
-            ValueError: if ``n_obstacles`` is negative.
-        """
+    def __init__(
+        self,
+        n_obstacles: int,
+        obstacle_size: float,
+        first: int,
+        color: tuple[float, float, float] = OBSTACLE_COLOR,
+    ) -> None:
         if int(n_obstacles) < 0:
             raise ValueError(f"n_obstacles must be non-negative, got {n_obstacles}")
         self.n_obstacles = int(n_obstacles)
         self.obstacle_size = float(obstacle_size)
+        self.first = int(first)
+        self.color = color
 
     @property
-    def n_marks(self) -> int:
-        """Number of static, non-colliding entities between the agents and the obstacles."""
-        return 0
+    def idx(self) -> np.ndarray:
+        """Entity indices of the obstacles, ``[M]``."""
+        return np.arange(self.first, self.first + self.n_obstacles)
 
-    @property
-    def obstacle_idx(self) -> np.ndarray:
-        """Entity indices of the obstacles, ``[M]`` (after the agents and the marks)."""
-        start = self.n_agents + self.n_marks
-        return np.arange(start, start + self.n_obstacles)
-
-    def entity_spec(self, agent_size: float | np.ndarray, **options) -> EntitySpec:
-        """Agents, :attr:`n_marks` marks, then the obstacles (:func:`.base.entity_layout`).
+    def entity_spec(self, n_agents: int, agent_size: float | np.ndarray, **options) -> EntitySpec:
+        """Agents, ``first − n_agents`` marks, then the obstacles (:func:`.base.entity_layout`).
 
         Args:
+            n_agents: number of agents ``N``.
             agent_size: agent radius, one for all or ``[N]``.
             **options: ``mark_size``, ``agent_max_speed`` of ``entity_layout``.
         """
         return entity_layout(
-            self.n_agents,
+            n_agents,
             agent_size,
-            n_marks=self.n_marks,
+            n_marks=self.first - n_agents,
             n_obstacles=self.n_obstacles,
             obstacle_size=self.obstacle_size,
             **options,
         )
 
-    def place_obstacles(
+    def place(
         self,
         rng: np.random.Generator,
         low: float | Sequence[float],
@@ -115,25 +111,19 @@ class ObstacleField(NeighbourConstraints):
             avoid=avoid,
         )
 
-    def obstacle_collisions(self, world: World) -> np.ndarray:
+    def collisions(self, world: World) -> np.ndarray:
         """Number of obstacles each agent overlaps, ``[B, N]``."""
-        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.obstacle_idx))
+        return world.memo("obstacle_collisions", lambda: overlap_counts(world, self.idx))
 
-    def neighbour_constraints(
-        self, world: World, force_jacobian: np.ndarray | float | None, **options
-    ) -> Constraints:
-        return super().neighbour_constraints(
-            world,
-            force_jacobian,
-            obstacle_idx=self.obstacle_idx,
-            n_constraint_obstacles=self.n_constraint_obstacles,
-            **options,
-        )
+    def collisions_with_agents(self, world: World, n_agents: int) -> np.ndarray:
+        """Number of other agents and obstacles each agent overlaps, ``[B, N]``."""
 
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
-        colors[self.obstacle_idx] = self.obstacle_color
+        def compute() -> np.ndarray:
+            return overlap_counts(world, slice(0, n_agents)) + self.collisions(world)
+
+        return world.memo("collisions", compute)
+
+    def paint(self, colors: np.ndarray) -> np.ndarray:
+        """``colors`` ``[E, 3]`` with the obstacles in their colour (in place)."""
+        colors[self.idx] = self.color
         return colors
-
-    def extra_repr(self) -> str:
-        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

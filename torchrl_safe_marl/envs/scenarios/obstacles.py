@@ -42,16 +42,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchrl_safe_marl.envs.scenarios.base import Constraints, part_attribute
 from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
 from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.scenarios.observation_layout import ObservationLayout
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
 
-class Obstacles(ObstacleField, Navigation):
-    """Cooperative navigation with static obstacles.
+class Obstacles(Navigation):
+    """Cooperative navigation with static obstacles, an :class:`.ObstacleField` part.
 
     Args:
         n_agents: number of agents ``N`` (and of landmarks unless given).
@@ -90,6 +92,9 @@ class Obstacles(ObstacleField, Navigation):
     """
 
     name = "obstacles"
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
 
     def __init__(
         self,
@@ -128,16 +133,20 @@ class Obstacles(ObstacleField, Navigation):
             radius=radius,
             knn_mode=knn_mode,
         )
-        self._init_obstacles(n_obstacles, obstacle_size)
+        # the obstacles come after the agents and the landmarks
+        first = self.n_agents + self.n_landmarks
+        self.obstacles = ObstacleField(n_obstacles, obstacle_size, first=first)
         self.obstacle_penalty = float(obstacle_penalty)
-        self._init_obstacle_constraints(n_constraint_obstacles)
-
-    @property
-    def n_marks(self) -> int:
-        return self.n_landmarks  # the obstacles come after the agents and the landmarks
+        self.collision = CollisionConstraints(
+            n_constraint_agents,
+            n_constraint_obstacles,
+            constraint_margin,
+            agent_partners=self.n_agents - 1,
+            n_obstacles=self.n_obstacles,
+        )
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entity_spec(self.agent_size)
+        spec = self.obstacles.entity_spec(self.n_agents, self.agent_size)
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
@@ -150,7 +159,7 @@ class Obstacles(ObstacleField, Navigation):
             agents = rng.uniform(-1.0, 1.0, (num_reset, self.n_agents, dim_p))
         landmarks = rng.uniform(-1.0, 1.0, (num_reset, self.n_landmarks, dim_p))
         avoid = np.concatenate([agents, landmarks], axis=1)
-        obstacles = self.place_obstacles(rng, -0.9, 0.9, self.agent_size, avoid)
+        obstacles = self.obstacles.place(rng, -0.9, 0.9, self.agent_size, avoid)
         world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
         world.vel[env_ids] = 0.0
 
@@ -167,9 +176,18 @@ class Obstacles(ObstacleField, Navigation):
         obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
         return [*super().local_observation_parts(world), obstacle_rel]
 
+    def obstacle_collisions(self, world: World) -> np.ndarray:
+        """Number of obstacles each agent overlaps, ``[B, N]``."""
+        return self.obstacles.collisions(world)
+
     def collisions(self, world: World) -> np.ndarray:
         return world.memo(
             "collisions", lambda: self.agent_collisions(world) + self.obstacle_collisions(world)
+        )
+
+    def constraints(self, world: World) -> Constraints:
+        return self.collision.constraints(
+            world, self.force_gain(world), obstacle_idx=self.obstacle_idx
         )
 
     def reward(self, world: World) -> np.ndarray:
@@ -180,3 +198,9 @@ class Obstacles(ObstacleField, Navigation):
         info = super().info(world)  # its collisions: agents and obstacles
         info["obstacle_collisions"] = self.obstacle_collisions(world).astype(np.float64)
         return info
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.obstacles.paint(super().entity_colors(world))
+
+    def extra_repr(self) -> str:
+        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

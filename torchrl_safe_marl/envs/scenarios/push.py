@@ -45,21 +45,26 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_safe_marl.envs.scenarios.base import (
-    AdversariesFirst,
     Constraints,
     GroupActions,
+    Scenario,
+    Teams,
     entity_layout,
     other_agents,
+    part_attribute,
 )
 from torchrl_safe_marl.envs.scenarios.constraints import pair_collisions
-from torchrl_safe_marl.envs.scenarios.neighbour_constraints import NeighbourConstraints
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.world import World
 
 ADVERSARY_COLOR = (0.75, 0.25, 0.25)  # mpe2 simple_push
 
 
-class Push(AdversariesFirst, NeighbourConstraints):
+class Push(Scenario):
     """Good agents reach a goal only they know; adversaries push them off it.
+
+    Its two teams are a :class:`.Teams` part, its constraints a
+    :class:`.CollisionConstraints` part.
 
     Args:
         n_agents: number of good agents ``N`` (mpe2: 1); the world has ``M + N`` agents.
@@ -86,6 +91,14 @@ class Push(AdversariesFirst, NeighbourConstraints):
 
     name = "push"
     dim_c = 2
+    n_adversaries = part_attribute("teams", "n_adversaries")
+    n_good = part_attribute("teams", "n_good")
+    adversaries = part_attribute("teams", "adversaries")
+    good_agents = part_attribute("teams", "good_agents")
+    is_adversary = part_attribute("teams", "is_adversary")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
 
     def __init__(
         self,
@@ -105,19 +118,18 @@ class Push(AdversariesFirst, NeighbourConstraints):
             )
         if leader and int(n_adversaries) < 2:
             raise ValueError(f"leader=True needs n_adversaries >= 2, got {n_adversaries}")
-        super().__init__(int(n_adversaries) + int(n_agents))
-        self.n_good, self.n_adversaries = int(n_agents), int(n_adversaries)
+        self.teams = Teams(n_adversaries=int(n_adversaries), n_good=int(n_agents))
+        super().__init__(self.teams.n_agents)
         self.n_landmarks = int(n_landmarks)
         self.leader = bool(leader)
         self.agent_size, self.landmark_size = float(agent_size), float(landmark_size)
-        self._init_neighbour_constraints(
+        self.collision = CollisionConstraints(
             n_constraint_agents,
             None,
             constraint_margin,
             agent_partners=max(self.n_good, self.n_adversaries) - 1,
         )
-        self.is_adversary = np.arange(self.n_agents) < self.n_adversaries  # [N]
-        self._team_mates = self.is_adversary[:, None] == self.is_adversary[None, :]  # [N, N]
+        self._team_mates = self.teams.team_mates  # [N, N]
         self._others = other_agents(self.n_agents)  # [N, N-1], mpe2's order
         channels = (np.arange(self.n_landmarks) + 1) % 3
         self.landmark_colors = np.full((self.n_landmarks, 3), 0.1)
@@ -227,7 +239,7 @@ class Push(AdversariesFirst, NeighbourConstraints):
         return np.concatenate([adversary, -distance[:, self.good_agents]], axis=1)
 
     def constraints(self, world: World) -> Constraints:
-        return self.neighbour_constraints(
+        return self.collision.constraints(
             world, self.force_gain(world), agent_pairs=self._team_mates
         )
 

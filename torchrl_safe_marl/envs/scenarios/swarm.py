@@ -50,11 +50,20 @@ import math
 import numpy as np
 
 from torchrl_safe_marl.envs.neighbours import k_nearest, use_tree
-from torchrl_safe_marl.envs.scenarios.base import non_negative, positive
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    non_negative,
+    other_agents,
+    part_attribute,
+    positive,
+)
 from torchrl_safe_marl.envs.scenarios.constraints import agent_candidates
 from torchrl_safe_marl.envs.scenarios.local_observation import nearest_first, pairwise_distances
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
+from torchrl_safe_marl.envs.scenarios.obstacle_field import OBSTACLE_COLOR, ObstacleField  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.scenarios.targets import TargetScenario
+from torchrl_safe_marl.envs.scenarios.targets import TARGET_COLOR, Targets  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.world import World
 
 
@@ -70,7 +79,7 @@ def arena_side(n_agents: int, density: float) -> float:
     return math.sqrt(n_agents / density)
 
 
-class Swarm(TargetScenario):
+class Swarm(Scenario):
     """Swarm navigation at constant density (module docstring).
 
     Args:
@@ -117,6 +126,14 @@ class Swarm(TargetScenario):
 
     name = "swarm"
     target_size = 0.05
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
+    target_slice = part_attribute("targets", "target_slice")
+    capture_radius = part_attribute("targets", "capture_radius")
 
     def __init__(
         self,
@@ -146,15 +163,17 @@ class Swarm(TargetScenario):
             raise ValueError(f"n_agents must be at least 2 for a swarm, got {n_agents}")
         if n_constraint_agents is None:
             n_constraint_agents = min(6, int(n_agents) - 1)
-        super().__init__(
-            n_agents,
-            n_obstacles,
-            obstacle_size,
+        super().__init__(n_agents)
+        self.obstacles = ObstacleField(n_obstacles, obstacle_size, first=2 * self.n_agents)
+        self.collision = CollisionConstraints(
             n_constraint_agents,
             n_constraint_obstacles,
             constraint_margin,
-            goal_radius,
+            agent_partners=self.n_agents - 1,
+            n_obstacles=self.n_obstacles,
         )
+        self.targets = Targets(self.n_agents, self.target_size, goal_radius)
+        self._others = other_agents(self.n_agents)  # [N, N-1]
         self.density = positive("density", density)
         self.max_travel = positive("max_travel", max_travel, allow_none=True)
         self.agent_size = positive("agent_size", agent_size)
@@ -187,7 +206,12 @@ class Swarm(TargetScenario):
         self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entities(self.agent_size, self.max_speed)
+        spec = self.obstacles.entity_spec(
+            self.n_agents,
+            self.agent_size,
+            mark_size=self.target_size,
+            agent_max_speed=self.max_speed,
+        )
         self.prev_distance = np.zeros((num_envs, self.n_agents))
         self._last_distance = np.zeros((num_envs, self.n_agents))
         return World(
@@ -208,7 +232,7 @@ class Swarm(TargetScenario):
             high = np.minimum(starts + self.max_travel, half)
         goals = place_apart(rng, num_reset, self.n_agents, low, high, 2, self.min_separation)
         avoid = np.concatenate([starts, goals], axis=1)
-        obstacles = self.place_obstacles(rng, -half, half, self.agent_size, avoid)
+        obstacles = self.obstacles.place(rng, -half, half, self.agent_size, avoid)
         world.pos[env_ids] = np.concatenate([starts, goals, obstacles], axis=1)
         world.vel[env_ids] = 0.0
         distance = np.linalg.norm(goals - starts, axis=-1)  # [b, N]
@@ -218,6 +242,26 @@ class Swarm(TargetScenario):
     def after_step(self, world: World) -> None:
         self.prev_distance = self._last_distance
         self._last_distance = self.target_distance(world).copy()
+
+    # ---- the parts' per-step quantities ----------------------------------------------
+    def to_target(self, world: World) -> np.ndarray:
+        """Vector from each agent to its target, ``[B, N, D]``."""
+        return self.targets.to_target(world)
+
+    def goals(self, world: World) -> np.ndarray:
+        """Each agent's target, ``[B, N, D]`` (a view of the world's state)."""
+        return self.targets.goals(world)
+
+    def target_distance(self, world: World) -> np.ndarray:
+        """Distance of every agent to its own target, ``[B, N]``."""
+        return self.targets.distance(world)
+
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of agents and obstacles each agent overlaps, ``[B, N]``."""
+        return self.obstacles.collisions_with_agents(world, self.n_agents)
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.targets.paint(self.obstacles.paint(super().entity_colors(world)))
 
     # ---- per-step quantities -------------------------------------------------------------
     def nearest_agents(self, world: World) -> tuple[np.ndarray, np.ndarray]:
@@ -263,6 +307,11 @@ class Swarm(TargetScenario):
             )
         return np.concatenate(parts, axis=-1, dtype=np.float32)
 
+    def constraints(self, world: World) -> Constraints:
+        return self.collision.constraints(
+            world, self.force_gain(world), obstacle_idx=self.obstacle_idx
+        )
+
     def reached(self, world: World) -> np.ndarray:
         """Whether each agent is within ``goal_radius`` of its goal, ``[B, N]``."""
         return self.target_distance(world) < self.capture_radius
@@ -286,6 +335,6 @@ class Swarm(TargetScenario):
 
     def extra_repr(self) -> str:
         return (
-            f"{super().extra_repr()}, density={self.density}, side={self.side:.3g}, "
+            f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, density={self.density}, side={self.side:.3g}, "
             f"max_travel={self.max_travel}"
         )

@@ -45,8 +45,14 @@ from typing import Literal
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import other_agents
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    other_agents,
+    part_attribute,
+)
 from torchrl_safe_marl.envs.scenarios.chase import ADVERSARY, GOOD, Chase
+from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.world import World
 
@@ -60,8 +66,9 @@ ObservationLayout = Literal["mpe", "common"]
 OBSERVATION_LAYOUTS = ("mpe", "common")
 
 
-class Tag(Chase):
-    """Predator–prey among static obstacles.
+class Tag(Scenario):
+    """Predator–prey among static obstacles: a :class:`.Chase`, an
+    :class:`.ObstacleField` and :class:`.CollisionConstraints`, the parts it holds.
 
     Args:
         n_pursuers: number of pursuers ``P`` (mpe2's ``num_adversaries``: 3).
@@ -98,7 +105,18 @@ class Tag(Chase):
     """
 
     name = "tag"
-    obstacle_color = (0.25, 0.25, 0.25)  # mpe2 landmark
+    n_adversaries = part_attribute("teams", "n_adversaries")
+    n_good = part_attribute("teams", "n_good")
+    adversaries = part_attribute("teams", "adversaries")
+    good_agents = part_attribute("teams", "good_agents")
+    is_adversary = part_attribute("teams", "is_adversary")
+    agent_size = part_attribute("chase", "agent_size")
+    agent_max_speed = part_attribute("chase", "agent_max_speed")
+    catch_reward = part_attribute("chase", "catch_reward")
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
 
     def __init__(
         self,
@@ -124,19 +142,23 @@ class Tag(Chase):
             raise ValueError(
                 f"unknown observation_layout {observation_layout!r}; known: {OBSERVATION_LAYOUTS}"
             )
-        super().__init__(
+        self.chase = Chase(
+            self.name,
             n_pursuers,
             n_evaders,
-            n_obstacles,
-            obstacle_size,
             size=(pursuer_size, evader_size),
             accel=(pursuer_accel, evader_accel),
             max_speed=(pursuer_max_speed, evader_max_speed),
             catch_reward=catch_reward,
-            n_constraint_agents=n_constraint_agents,
-            n_constraint_obstacles=n_constraint_obstacles,
-            constraint_margin=constraint_margin,
             terminate_on_success=terminate_on_success,
+        )
+        self.teams = self.chase.teams
+        super().__init__(self.teams.n_agents)
+        self.obstacles = ObstacleField(
+            n_obstacles, obstacle_size, first=self.n_agents, color=(0.25, 0.25, 0.25)
+        )  # mpe2 landmark colour
+        self.collision = self.chase.collision_constraints(
+            n_constraint_agents, n_constraint_obstacles, constraint_margin, self.n_obstacles
         )
         self.shaping = shaping
         self.observation_layout = observation_layout
@@ -153,11 +175,40 @@ class Tag(Chase):
         return {ADVERSARY: self.adversaries, GOOD: self.good_agents}
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entity_spec(self.agent_size, agent_max_speed=self.agent_max_speed)
+        spec = self.obstacles.entity_spec(
+            self.n_agents, self.agent_size, agent_max_speed=self.agent_max_speed
+        )
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
-        self.place_agents(world, env_ids, rng)
+        self.chase.place_agents(world, env_ids, rng, self.obstacles)
+
+    # ---- dynamics ------------------------------------------------------------------
+    def action_force(self, world: World, action: np.ndarray) -> np.ndarray:
+        return self.chase.action_force(action)
+
+    def force_gain(self, world: World) -> np.ndarray:
+        return self.chase.agent_accel  # [N]
+
+    # ---- per-step outputs ------------------------------------------------------------
+    def chase_distances(self, world: World) -> np.ndarray:
+        """Distance of every pursuer to every evader, ``[B, P, E]``."""
+        return self.chase.chase_distances(world)
+
+    def collisions(self, world: World) -> np.ndarray:
+        return self.chase.collisions(world, self.obstacles)
+
+    def constraints(self, world: World) -> Constraints:
+        return self.chase.constraints(world, self.collision, self.obstacles)
+
+    def info(self, world: World) -> dict[str, np.ndarray]:
+        return self.chase.info(world, self.obstacles)
+
+    def terminated(self, world: World) -> np.ndarray:
+        return self.chase.terminated(world)
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.chase.paint(self.obstacles.paint(super().entity_colors(world)))
 
     def observation(self, world: World) -> np.ndarray | dict[str, np.ndarray]:
         pos, vel = world.agent_pos, world.agent_vel  # [B, N, D]
@@ -179,7 +230,7 @@ class Tag(Chase):
         return observations
 
     def reward(self, world: World) -> np.ndarray:
-        team_catches, caught_by = self.catch_counts(world)  # [B], [B, E]
+        team_catches, caught_by = self.chase.catch_counts(world)  # [B], [B, E]
         pursuer = np.repeat(self.catch_reward * team_catches[:, None], self.n_adversaries, 1)
         evader = -self.catch_reward * caught_by - boundary_penalty(world.pos[:, self.good_agents])
         if self.shaping:

@@ -1,77 +1,44 @@
-"""Agents that each travel to a target of their own, among static obstacles.
+"""A target of its own for every agent, the part that :mod:`.uav`, :mod:`.unicycle` and
+:mod:`.swarm` share.
 
-The layout and the per-step quantities shared by :mod:`.uav` and :mod:`.unicycle`:
-the world holds the ``N`` agents, then one target per agent (agent ``i``'s target is
-entity ``N + i``; static, not colliding), then ``M`` static obstacles.
+The world holds the ``N`` agents, then one target per agent (agent ``i``'s target is
+entity ``N + i``; static, not colliding), then the scenario's ``M`` static obstacles
+(:class:`.obstacle_field.ObstacleField`, from entity ``2·N`` on). A :class:`Targets`
+part holds the target slice and the per-step quantities on it.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
-
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import other_agents
-from torchrl_safe_marl.envs.scenarios.constraints import overlap_counts
-from torchrl_safe_marl.envs.scenarios.obstacle_field import (  # noqa: F401 - colour re-exported
-    OBSTACLE_COLOR,
-    ObstacleField,
-)
-from torchrl_safe_marl.envs.world import EntitySpec, World
+from torchrl_safe_marl.envs.world import World
 
 TARGET_COLOR = (0.6, 0.6, 0.95)
 
 
-class TargetScenario(ObstacleField):
-    """Base of the scenarios where every agent has its own target.
+class Targets:
+    """Agent ``i``'s target is entity ``N + i``.
 
     Args:
         n_agents: number of agents ``N`` (and of targets).
-        n_obstacles: number of static obstacles ``M``.
-        obstacle_size: obstacle radius.
-        n_constraint_agents: other agents each agent has a collision constraint for,
-            default ``min(2, N − 1)``.
-        n_constraint_obstacles: obstacles each agent has a collision constraint for,
-            default ``min(2, M)``.
-        constraint_margin: clearance added to the sum of radii in the constraints.
+        target_size: radius of a target (it does not collide).
         capture_radius: distance to the target that counts as reached.
+
+    Examples:
+        >>> Targets(3, 0.05, 0.1).target_slice
+        slice(3, 6, None)
     """
 
-    target_size: ClassVar[float]  # radius of a target (it does not collide)
-
-    def __init__(
-        self,
-        n_agents: int,
-        n_obstacles: int,
-        obstacle_size: float,
-        n_constraint_agents: int | None,
-        n_constraint_obstacles: int | None,
-        constraint_margin: float,
-        capture_radius: float,
-    ) -> None:
-        super().__init__(n_agents)
-        self._init_obstacles(n_obstacles, obstacle_size)
-        self._init_neighbour_constraints(
-            n_constraint_agents, n_constraint_obstacles, constraint_margin
-        )
+    def __init__(self, n_agents: int, target_size: float, capture_radius: float) -> None:
+        self.n_agents = int(n_agents)
+        self.target_size = float(target_size)
         self.capture_radius = float(capture_radius)
-        self._others = other_agents(self.n_agents)  # [N, N-1]
 
     @property
     def target_slice(self) -> slice:
+        """Entity indices of the targets."""
         return slice(self.n_agents, 2 * self.n_agents)
 
-    @property
-    def n_marks(self) -> int:
-        return self.n_agents  # the obstacles come after the agents and their targets
-
-    def entities(self, agent_size: float, agent_max_speed: float) -> EntitySpec:
-        """Agents, their targets, obstacles (:meth:`.ObstacleField.entity_spec`)."""
-        return self.entity_spec(
-            agent_size, mark_size=self.target_size, agent_max_speed=agent_max_speed
-        )
-
-    # ---- per-step quantities -------------------------------------------------------------
     def to_target(self, world: World) -> np.ndarray:
         """Vector from each agent to its target, ``[B, N, D]``."""
         return world.pos[:, self.target_slice] - world.agent_pos
@@ -80,20 +47,15 @@ class TargetScenario(ObstacleField):
         """Each agent's target, ``[B, N, D]`` (a view of the world's state)."""
         return world.pos[:, self.target_slice]
 
-    def target_distance(self, world: World) -> np.ndarray:
+    def distance(self, world: World) -> np.ndarray:
         """Distance of every agent to its own target, ``[B, N]``."""
         return world.memo("target_distance", lambda: np.linalg.norm(self.to_target(world), axis=-1))
 
-    def collisions(self, world: World) -> np.ndarray:
-        """Number of agents and obstacles each agent overlaps, ``[B, N]``."""
+    def reached(self, world: World) -> np.ndarray:
+        """Whether each agent is within ``capture_radius`` of its target, ``[B, N]``."""
+        return self.distance(world) < self.capture_radius
 
-        def compute() -> np.ndarray:
-            with_agents = overlap_counts(world, slice(0, self.n_agents))
-            return with_agents + self.obstacle_collisions(world)
-
-        return world.memo("collisions", compute)
-
-    def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
+    def paint(self, colors: np.ndarray) -> np.ndarray:
+        """``colors`` ``[E, 3]`` with the targets in their colour (in place)."""
         colors[self.target_slice] = TARGET_COLOR
         return colors

@@ -84,7 +84,14 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_safe_marl.envs.actuators import ThrustActuator
-from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative, positive
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    non_negative,
+    other_agents,
+    part_attribute,
+    positive,
+)
 from torchrl_safe_marl.envs.scenarios.constraints import stopping_points
 from torchrl_safe_marl.envs.scenarios.local_observation import (
     KNNMode,
@@ -92,12 +99,10 @@ from torchrl_safe_marl.envs.scenarios.local_observation import (
     pairwise_distances,
     without_self,
 )
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
+from torchrl_safe_marl.envs.scenarios.obstacle_field import OBSTACLE_COLOR, ObstacleField  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
-    OBSTACLE_COLOR,
-    TARGET_COLOR,
-    TargetScenario,
-)
+from torchrl_safe_marl.envs.scenarios.targets import TARGET_COLOR, Targets  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.world import World
 
 REWARDS = ("table", "shaped")
@@ -141,7 +146,7 @@ def arena_boxes(scale: float | None, uav_size: float) -> tuple[Box, Box]:
     return agents, obstacles
 
 
-class UAV(TargetScenario):
+class UAV(Scenario):
     """3-D target navigation of UAVs steered by pitch and yaw.
 
     Args:
@@ -195,6 +200,14 @@ class UAV(TargetScenario):
     name = "uav"
     dim_p = 3
     target_size = 0.05
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
+    target_slice = part_attribute("targets", "target_slice")
+    capture_radius = part_attribute("targets", "capture_radius")
 
     def __init__(
         self,
@@ -220,15 +233,17 @@ class UAV(TargetScenario):
     ) -> None:
         if n_constraint_agents is None:  # UAVs converge from every side: more than two
             n_constraint_agents = min(4, int(n_agents) - 1)
-        super().__init__(
-            n_agents,
-            n_obstacles,
-            obstacle_size,
+        super().__init__(n_agents)
+        self.obstacles = ObstacleField(n_obstacles, obstacle_size, first=2 * self.n_agents)
+        self.collision = CollisionConstraints(
             n_constraint_agents,
             n_constraint_obstacles,
             constraint_margin,
-            capture_radius,
+            agent_partners=self.n_agents - 1,
+            n_obstacles=self.n_obstacles,
         )
+        self.targets = Targets(self.n_agents, self.target_size, capture_radius)
+        self._others = other_agents(self.n_agents)  # [N, N-1]
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; known: {REWARDS}")
         self.uav_size = float(uav_size)
@@ -257,7 +272,9 @@ class UAV(TargetScenario):
         return 2  # pitch, yaw
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entities(self.uav_size, self.max_speed)
+        spec = self.obstacles.entity_spec(
+            self.n_agents, self.uav_size, mark_size=self.target_size, agent_max_speed=self.max_speed
+        )
         self.prev_distance = np.zeros((num_envs, self.n_agents))
         self._last_distance = np.zeros((num_envs, self.n_agents))
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
@@ -272,7 +289,7 @@ class UAV(TargetScenario):
             target_high = np.minimum(uavs + self.max_travel, high)
         targets = place_apart(rng, num_reset, self.n_agents, target_low, target_high, 3, 2.0 * size)
         avoid = np.concatenate([uavs, targets], axis=1)
-        obstacles = self.place_obstacles(rng, *self.obstacle_box, size, avoid)
+        obstacles = self.obstacles.place(rng, *self.obstacle_box, size, avoid)
         world.pos[env_ids] = np.concatenate([uavs, targets, obstacles], axis=1)
         world.vel[env_ids] = 0.0
         distance = np.linalg.norm(uavs - targets, axis=-1)  # [b, N]
@@ -300,6 +317,26 @@ class UAV(TargetScenario):
             world.state_changed()
         self.prev_distance = self._last_distance
         self._last_distance = self.target_distance(world).copy()
+
+    # ---- the parts' per-step quantities ----------------------------------------------
+    def to_target(self, world: World) -> np.ndarray:
+        """Vector from each agent to its target, ``[B, N, D]``."""
+        return self.targets.to_target(world)
+
+    def goals(self, world: World) -> np.ndarray:
+        """Each agent's target, ``[B, N, D]`` (a view of the world's state)."""
+        return self.targets.goals(world)
+
+    def target_distance(self, world: World) -> np.ndarray:
+        """Distance of every agent to its own target, ``[B, N]``."""
+        return self.targets.distance(world)
+
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of agents and obstacles each agent overlaps, ``[B, N]``."""
+        return self.obstacles.collisions_with_agents(world, self.n_agents)
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.targets.paint(self.obstacles.paint(super().entity_colors(world)))
 
     # ---- per-step quantities -------------------------------------------------------------
     def heading_angle(self, world: World) -> np.ndarray:
@@ -372,18 +409,17 @@ class UAV(TargetScenario):
 
     def constraints(self, world: World) -> Constraints:
         # unit force gain: the jacobian is ∂c(s')/∂F, the thrust map is the actuator's
-        collision = self.neighbour_constraints(world, 1.0)
-        value, force_jacobian, partner = collision.value, collision.jacobian, collision.partner
+        collision = self.collision.constraints(world, 1.0, obstacle_idx=self.obstacle_idx)
+        terms = [Constraints(collision.value, None, collision.partner, collision.jacobian)]
         if self.ground:
             # r − q_z ≤ 0 on the stopping point q, ∂q′/∂F = dt²/(m·d)
             floor = self.uav_size - stopping_points(world)[:, : self.n_agents, 2]  # [B, N]
             gain = world.dt**2 / (world.entities.mass[: self.n_agents] * world.damping)  # [N]
             floor_jacobian = np.zeros((world.num_envs, self.n_agents, 1, 3))
             floor_jacobian[..., 0, 2] = -gain
-            value = np.concatenate([value, floor[..., None]], axis=-1)
-            force_jacobian = np.concatenate([force_jacobian, floor_jacobian], axis=-2)
-            partner = np.concatenate([partner, np.full(floor.shape + (1,), -1)], axis=-1)
-        return Constraints(value, None, partner, force_jacobian=force_jacobian)
+            partner = np.full(floor.shape + (1,), -1)
+            terms.append(Constraints(floor[..., None], None, partner, floor_jacobian))
+        return Constraints.cat(*terms)
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         reached = self.reached(world).astype(np.float64)
@@ -399,7 +435,9 @@ class UAV(TargetScenario):
         return info
 
     def extra_repr(self) -> str:
-        text = f"{super().extra_repr()}, reward={self.reward_kind!r}"
+        text = (
+            f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}, reward={self.reward_kind!r}"
+        )
         if self.density is not None:
             text += f", density={self.density}, scale={self.scale:.3g}"
         if self.max_travel is not None:

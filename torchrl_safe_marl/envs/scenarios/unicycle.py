@@ -55,19 +55,23 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, non_negative
-from torchrl_safe_marl.envs.scenarios.placement import place_apart
-from torchrl_safe_marl.envs.scenarios.targets import (  # noqa: F401 - colours re-exported
-    OBSTACLE_COLOR,
-    TARGET_COLOR,
-    TargetScenario,
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    Scenario,
+    non_negative,
+    other_agents,
+    part_attribute,
 )
+from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
+from torchrl_safe_marl.envs.scenarios.obstacle_field import OBSTACLE_COLOR, ObstacleField  # noqa: F401 - colour re-exported
+from torchrl_safe_marl.envs.scenarios.placement import place_apart
+from torchrl_safe_marl.envs.scenarios.targets import TARGET_COLOR, Targets  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.world import World
 
 _EPS = 1e-9
 
 
-class Unicycle(TargetScenario):
+class Unicycle(Scenario):
     """Unicycle robots driving to the corners of a square without colliding.
 
     Args:
@@ -99,6 +103,14 @@ class Unicycle(TargetScenario):
 
     name = "unicycle"
     target_size = 0.02
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
+    target_slice = part_attribute("target_marks", "target_slice")
+    capture_radius = part_attribute("target_marks", "capture_radius")
 
     def __init__(
         self,
@@ -116,15 +128,17 @@ class Unicycle(TargetScenario):
         constraint_margin: float = 0.0,
         capture_radius: float = 0.05,
     ) -> None:
-        super().__init__(
-            n_agents,
-            n_obstacles,
-            obstacle_size,
+        super().__init__(n_agents)
+        self.obstacles = ObstacleField(n_obstacles, obstacle_size, first=2 * self.n_agents)
+        self.collision = CollisionConstraints(
             n_constraint_agents,
             n_constraint_obstacles,
             constraint_margin,
-            capture_radius,
+            agent_partners=self.n_agents - 1,
+            n_obstacles=self.n_obstacles,
         )
+        self.target_marks = Targets(self.n_agents, self.target_size, capture_radius)
+        self._others = other_agents(self.n_agents)  # [N, N-1]
         self.arena = np.broadcast_to(np.asarray(arena, dtype=np.float64), (self.dim_p,)).copy()
         if (self.arena <= robot_size).any():
             raise ValueError(f"arena={tuple(arena)} must exceed robot_size={robot_size}")
@@ -137,7 +151,12 @@ class Unicycle(TargetScenario):
         self.heading = np.zeros((0, self.n_agents))  # θ, [B, N]
 
     def make_world(self, num_envs: int) -> World:
-        spec = self.entities(self.robot_size, self.max_linear_speed)
+        spec = self.obstacles.entity_spec(
+            self.n_agents,
+            self.robot_size,
+            mark_size=self.target_size,
+            agent_max_speed=self.max_linear_speed,
+        )
         self.heading = np.zeros((num_envs, self.n_agents))
         return World(num_envs=num_envs, n_agents=self.n_agents, entities=spec, dim_p=self.dim_p)
 
@@ -149,7 +168,7 @@ class Unicycle(TargetScenario):
         )
         targets = np.broadcast_to(self.targets, (num_reset, *self.targets.shape))
         avoid = np.concatenate([robots, targets], axis=1)
-        obstacles = self.place_obstacles(
+        obstacles = self.obstacles.place(
             rng, -0.9 * self.arena, 0.9 * self.arena, self.robot_size, avoid
         )
         world.pos[env_ids] = np.concatenate([robots, targets, obstacles], axis=1)
@@ -171,6 +190,26 @@ class Unicycle(TargetScenario):
 
     def force_gain(self, world: World) -> None:
         return None  # the velocity direction depends on the turn action
+
+    # ---- the parts' per-step quantities ----------------------------------------------
+    def to_target(self, world: World) -> np.ndarray:
+        """Vector from each agent to its target, ``[B, N, D]``."""
+        return self.target_marks.to_target(world)
+
+    def goals(self, world: World) -> np.ndarray:
+        """Each agent's target, ``[B, N, D]`` (a view of the world's state)."""
+        return self.target_marks.goals(world)
+
+    def target_distance(self, world: World) -> np.ndarray:
+        """Distance of every agent to its own target, ``[B, N]``."""
+        return self.target_marks.distance(world)
+
+    def collisions(self, world: World) -> np.ndarray:
+        """Number of agents and obstacles each agent overlaps, ``[B, N]``."""
+        return self.obstacles.collisions_with_agents(world, self.n_agents)
+
+    def entity_colors(self, world: World) -> np.ndarray:
+        return self.target_marks.paint(self.obstacles.paint(super().entity_colors(world)))
 
     # ---- per-step quantities -------------------------------------------------------------
     def out_of_bounds(self, world: World) -> np.ndarray:
@@ -209,7 +248,9 @@ class Unicycle(TargetScenario):
         return super().cost(world) + self.out_of_bounds(world)
 
     def constraints(self, world: World) -> Constraints:
-        return self.neighbour_constraints(world, None, boundary=self.arena)
+        return self.collision.constraints(
+            world, None, obstacle_idx=self.obstacle_idx, boundary=self.arena
+        )
 
     def info(self, world: World) -> dict[str, np.ndarray]:
         distance = self.target_distance(world)
@@ -222,3 +263,6 @@ class Unicycle(TargetScenario):
 
     def terminated(self, world: World) -> np.ndarray:
         return self.crashed(world).any(axis=-1)
+
+    def extra_repr(self) -> str:
+        return f"n_agents={self.n_agents}, n_obstacles={self.n_obstacles}"

@@ -67,9 +67,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import GroupActions, other_agents
+from torchrl_safe_marl.envs.scenarios.base import (
+    Constraints,
+    GroupActions,
+    Scenario,
+    other_agents,
+    part_attribute,
+)
 from torchrl_safe_marl.envs.scenarios.chase import ADVERSARY, GOOD, Chase
 from torchrl_safe_marl.envs.scenarios.constraints import pair_collisions
+from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
 from torchrl_safe_marl.envs.scenarios.rewards import boundary_penalty
 from torchrl_safe_marl.envs.world import EntitySpec, World
 
@@ -82,8 +89,11 @@ FOOD_COLOR, FOREST_COLOR = (0.15, 0.15, 0.65), (0.6, 0.9, 0.6)
 LEADER_COLOR = (0.65, 0.15, 0.15)
 
 
-class WorldComm(Chase):
+class WorldComm(Scenario):
     """Leader adversaries see all and speak to their teams; forests hide; good agents eat.
+
+    It holds a :class:`.Chase`, an :class:`.ObstacleField` and
+    :class:`.CollisionConstraints`, its parts.
 
     Args:
         n_good: number of good agents ``E`` (mpe2's ``num_good``: 2).
@@ -126,9 +136,19 @@ class WorldComm(Chase):
 
     name = "world_comm"
     dim_c = 4
-    obstacle_color = (0.25, 0.25, 0.25)  # mpe2 landmark
-    adversary_color = (0.95, 0.45, 0.45)
-    good_color = (0.45, 0.95, 0.45)
+    n_adversaries = part_attribute("teams", "n_adversaries")
+    n_good = part_attribute("teams", "n_good")
+    adversaries = part_attribute("teams", "adversaries")
+    good_agents = part_attribute("teams", "good_agents")
+    is_adversary = part_attribute("teams", "is_adversary")
+    agent_size = part_attribute("chase", "agent_size")
+    agent_max_speed = part_attribute("chase", "agent_max_speed")
+    catch_reward = part_attribute("chase", "catch_reward")
+    n_obstacles = part_attribute("obstacles", "n_obstacles")
+    obstacle_size = part_attribute("obstacles", "obstacle_size")
+    obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
 
     def __init__(
         self,
@@ -151,19 +171,25 @@ class WorldComm(Chase):
                 f"world_comm needs at least one food and no negative forest count, "
                 f"got n_food={n_food}, n_forests={n_forests}"
             )
-        super().__init__(
+        self.chase = Chase(
+            self.name,
             n_adversaries,
             n_good,
-            n_obstacles,
-            obstacle_size=0.2,
             size=(0.075, 0.045),
             accel=(3.0, 4.0),
             max_speed=(1.0, 1.3),
             catch_reward=catch_reward,
-            n_constraint_agents=n_constraint_agents,
-            n_constraint_obstacles=n_constraint_obstacles,
-            constraint_margin=constraint_margin,
             terminate_on_success=terminate_on_success,
+            adversary_color=(0.95, 0.45, 0.45),
+            good_color=(0.45, 0.95, 0.45),
+        )
+        self.teams = self.chase.teams
+        super().__init__(self.teams.n_agents)
+        self.obstacles = ObstacleField(
+            n_obstacles, 0.2, first=self.n_agents, color=(0.25, 0.25, 0.25)
+        )  # mpe2 landmark colour
+        self.collision = self.chase.collision_constraints(
+            n_constraint_agents, n_constraint_obstacles, constraint_margin, self.n_obstacles
         )
         self.n_food, self.n_forests = int(n_food), int(n_forests)
         self.food_reward = float(food_reward)
@@ -258,12 +284,36 @@ class WorldComm(Chase):
         )
 
     def reset_world(self, world: World, env_ids: np.ndarray, rng: np.random.Generator) -> None:
-        self.place_agents(world, env_ids, rng)
+        self.chase.place_agents(world, env_ids, rng, self.obstacles)
         marks = np.r_[self.food_idx, self.forest_idx]  # mpe2: uniform in [-0.9, 0.9]
         shape = (len(env_ids), len(marks), world.dim_p)
         world.pos[env_ids[:, None], marks[None, :]] = rng.uniform(-0.9, 0.9, shape)
 
+    # ---- dynamics ------------------------------------------------------------------
+    def action_force(self, world: World, action: np.ndarray) -> np.ndarray:
+        return self.chase.action_force(action)
+
+    def force_gain(self, world: World) -> np.ndarray:
+        return self.chase.agent_accel  # [N]
+
     # ---- per-step quantities ---------------------------------------------------------
+    def caught(self, world: World) -> np.ndarray:
+        """Whether adversary ``p`` overlaps good agent ``e``, ``[B, P, E]``."""
+        return self.chase.caught(world)
+
+    def chase_distances(self, world: World) -> np.ndarray:
+        """Distance of every adversary to every good agent, ``[B, P, E]``."""
+        return self.chase.chase_distances(world)
+
+    def collisions(self, world: World) -> np.ndarray:
+        return self.chase.collisions(world, self.obstacles)
+
+    def constraints(self, world: World) -> Constraints:
+        return self.chase.constraints(world, self.collision, self.obstacles)
+
+    def terminated(self, world: World) -> np.ndarray:
+        return self.chase.terminated(world)
+
     def in_forest(self, world: World) -> np.ndarray:
         """Whether each agent overlaps each forest, ``[B, N, F]``."""
         return world.memo(
@@ -349,10 +399,10 @@ class WorldComm(Chase):
         (0 for an adversary)."""
         food = np.zeros((world.num_envs, self.n_agents))
         food[:, self.good_agents] = self.food_eaten(world)
-        return {**super().info(world), "food": food}
+        return {**self.chase.info(world, self.obstacles), "food": food}
 
     def entity_colors(self, world: World) -> np.ndarray:
-        colors = super().entity_colors(world)
+        colors = self.chase.paint(self.obstacles.paint(super().entity_colors(world)))
         colors[self.is_leader] = LEADER_COLOR
         colors[self.food_idx] = FOOD_COLOR
         colors[self.forest_idx] = FOREST_COLOR

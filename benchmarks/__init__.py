@@ -1,0 +1,1 @@
+"""Scripts that print measured tables; run each as ``python -m benchmarks.<script>``."""
