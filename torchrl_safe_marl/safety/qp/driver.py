@@ -106,42 +106,62 @@ def solve_box_qp(
         >>> x
         tensor([[0.5000, 0.5000]])
     """
-    if rho is not None and not rho > 0:
-        raise ValueError(f"rho must be positive, got {rho}")
-    if max_iter < 0:
-        raise ValueError(f"max_iter must be non-negative, got {max_iter}")
+    _check_options(rho, max_iter)
     upper = math.inf if rho is None else float(rho)
-    num_problems, n_rows = matrix.shape[0], matrix.shape[1]
-    iterations = 0
     with torch.no_grad(), _one_thread():
         problem = _Problem(
             *(t.detach().to(torch.float64) for t in (reference, matrix, offset, low, high))
         )
-        lam_out = problem.offset.new_zeros(num_problems, n_rows)
-        residual_out = problem.residual(lam_out, upper)
-        active = torch.nonzero(residual_out > 0).squeeze(-1)  # any constraint violated
-        if not _within_budget(active.numel(), n_rows, reference.shape[-1], False):
-            # one active constraint: Dalal's closed form is then the solution
-            lam, residual = _single_constraint(problem.select(active), upper)
-            lam_out[active], residual_out[active] = lam, residual
-            active = active[residual > tol]
-        for saturated in (False, True) if math.isfinite(upper) else (False,):
-            if active.numel() == 0:
-                break
-            solved = _solve_by_enumeration(problem.select(active), upper, saturated)
-            if solved is None:
-                continue
-            lam, residual = solved
-            lam_out[active], residual_out[active] = lam, residual
-            active = active[residual > tol]  # the working set
-        if active.numel() > 0:
-            lam, residual, iterations = _solve_interior_point(
-                problem.select(active), upper, tol, max_iter
-            )
-            lam_out[active], residual_out[active] = lam, residual
-    lam_out = lam_out.to(reference.dtype)
-    residual_out = residual_out.to(reference.dtype)
-    # the primal point, differentiable in x̃ and G with λ* held constant
-    unclipped = reference - _transpose_times(matrix, lam_out)
-    x = torch.maximum(torch.minimum(unclipped, high), low)
-    return x, lam_out, residual_out, iterations
+        lam, residual, iterations = _solve_multipliers(problem, upper, tol, max_iter)
+    lam = lam.to(reference.dtype)
+    residual = residual.to(reference.dtype)
+    return _primal_point(reference, matrix, low, high, lam), lam, residual, iterations
+
+
+def _check_options(rho: float | None, max_iter: int) -> None:
+    """Raise ``ValueError`` for a non-positive ``rho`` or a negative ``max_iter``."""
+    if rho is not None and not rho > 0:
+        raise ValueError(f"rho must be positive, got {rho}")
+    if max_iter < 0:
+        raise ValueError(f"max_iter must be non-negative, got {max_iter}")
+
+
+def _solve_multipliers(
+    problem: _Problem, upper: float, tol: float, max_iter: int
+) -> tuple[Tensor, Tensor, int]:
+    """The multipliers ``λ`` ``[P, M]``, their natural residuals ``[P]`` and the
+    interior-point iterations, each stage keeping the samples it solves (float64)."""
+    num_problems, n_rows = problem.matrix.shape[0], problem.matrix.shape[1]
+    iterations = 0
+    lam_out = problem.offset.new_zeros(num_problems, n_rows)
+    residual_out = problem.residual(lam_out, upper)
+    active = torch.nonzero(residual_out > 0).squeeze(-1)  # any constraint violated
+    if not _within_budget(active.numel(), n_rows, problem.reference.shape[-1], False):
+        # one active constraint: Dalal's closed form is then the solution
+        lam, residual = _single_constraint(problem.select(active), upper)
+        lam_out[active], residual_out[active] = lam, residual
+        active = active[residual > tol]
+    for saturated in (False, True) if math.isfinite(upper) else (False,):
+        if active.numel() == 0:
+            break
+        solved = _solve_by_enumeration(problem.select(active), upper, saturated)
+        if solved is None:
+            continue
+        lam, residual = solved
+        lam_out[active], residual_out[active] = lam, residual
+        active = active[residual > tol]  # the working set
+    if active.numel() > 0:
+        lam, residual, iterations = _solve_interior_point(
+            problem.select(active), upper, tol, max_iter
+        )
+        lam_out[active], residual_out[active] = lam, residual
+    return lam_out, residual_out, iterations
+
+
+def _primal_point(
+    reference: Tensor, matrix: Tensor, low: Tensor, high: Tensor, lam: Tensor
+) -> Tensor:
+    """``x(λ) = clip(x̃ − Gᵀλ)`` ``[P, D]``, differentiable in ``x̃`` and ``G`` with ``λ``
+    held constant."""
+    unclipped = reference - _transpose_times(matrix, lam)
+    return torch.maximum(torch.minimum(unclipped, high), low)
