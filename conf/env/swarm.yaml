@@ -22,6 +22,7 @@ collision_penalty: 1.0     # reward penalty per agent or obstacle overlapped; 0:
 n_constraint_agents: null  # nearest other agents with a collision constraint (null: min(6, N - 1))
 n_constraint_obstacles: null # nearest obstacles with a constraint (null: min(2, n_obstacles))
 constraint_margin: 0.0     # clearance added to the sum of radii in the constraints
+speed_limit: null          # each axis of the next velocity within ±speed_limit, 4 more constraints; null: none
 num_agent_neighbors: 4     # other agents in the observation, the nearest
 num_obstacle_neighbors: null # obstacles in the observation, the nearest (null: min(2, n_obstacles))
 radius: null               # only agents and obstacles within this distance are seen; null: any

@@ -32,6 +32,10 @@ Reward of agent ``i`` for a step from distance ``d_prev`` to ``d`` to its goal::
     r_i = progress_reward · (d_prev − d) + reach_reward · [d < goal_radius]
           − collision_penalty · collisions_i
 
+Constraints: the ``n_constraint_agents`` nearest agents and ``n_constraint_obstacles``
+nearest obstacles (:mod:`.constraints`), then, with ``speed_limit``, the speed limit
+of :mod:`.speed_limit`.
+
 Cost (:meth:`.Scenario.cost`): the agents and obstacles the agent overlaps. Info:
 ``collisions``, ``distance`` (to the goal), ``reached`` (within ``goal_radius``; the
 per-agent reach and success rates of :mod:`~torchrl_safe_marl.training.metrics`
@@ -63,6 +67,7 @@ from torchrl_safe_marl.envs.scenarios.local_observation import nearest_first, pa
 from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.scenarios.obstacle_field import OBSTACLE_COLOR, ObstacleField  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.scenarios.placement import place_apart
+from torchrl_safe_marl.envs.scenarios.speed_limit import speed_limit_constraints
 from torchrl_safe_marl.envs.scenarios.targets import TARGET_COLOR, Targets  # noqa: F401 - colour re-exported
 from torchrl_safe_marl.envs.world import World
 
@@ -109,6 +114,9 @@ class Swarm(Scenario):
             (default ``min(2, M)``).
         radius: only agents and obstacles within this distance are seen (``None``:
             any distance).
+        speed_limit: with a value, ``2·D`` more constraints an agent, each axis of its
+            next velocity within ``±speed_limit`` (:mod:`.speed_limit`), after the
+            collision constraints; ``None``: none.
 
     Raises:
         ValueError: for a bad ``density``, ``max_travel`` or other value, naming it.
@@ -158,6 +166,7 @@ class Swarm(Scenario):
         num_agent_neighbors: int = 4,
         num_obstacle_neighbors: int | None = None,
         radius: float | None = None,
+        speed_limit: float | None = None,
     ) -> None:
         if int(n_agents) < 2:
             raise ValueError(f"n_agents must be at least 2 for a swarm, got {n_agents}")
@@ -201,6 +210,7 @@ class Swarm(Scenario):
             )
         self.num_obstacle_neighbors = int(num_obstacle_neighbors)
         self.radius = positive("radius", radius, allow_none=True)
+        self.speed_limit = positive("speed_limit", speed_limit, allow_none=True)
         self.side = arena_side(self.n_agents, self.density)
         self.prev_distance = np.zeros((0, self.n_agents))  # [B, N] before the last step
         self._last_distance = np.zeros((0, self.n_agents))  # [B, N] at the last seen state
@@ -308,9 +318,11 @@ class Swarm(Scenario):
         return np.concatenate(parts, axis=-1, dtype=np.float32)
 
     def constraints(self, world: World) -> Constraints:
-        return self.collision.constraints(
-            world, self.force_gain(world), obstacle_idx=self.obstacle_idx
-        )
+        gain = self.force_gain(world)
+        collision = self.collision.constraints(world, gain, obstacle_idx=self.obstacle_idx)
+        if self.speed_limit is None:
+            return collision
+        return Constraints.cat(collision, speed_limit_constraints(world, self.speed_limit, gain))
 
     def reached(self, world: World) -> np.ndarray:
         """Whether each agent is within ``goal_radius`` of its goal, ``[B, N]``."""
