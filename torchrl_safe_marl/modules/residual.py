@@ -12,6 +12,38 @@ learning (Silver et al. 2018, arXiv 1812.06298; Johannink et al. 2019, arXiv 181
 as GCBF+ acts on top of a nominal controller. The nominal part is a function of the state
 with no parameters, so the actor loss's gradient reaches :math:`\theta` only, and
 parameter-space noise perturbs :math:`\theta` only.
+
+**Zero initialisation** (``zero_init=True``, the default): the last layer of
+:math:`\mu_\theta` starts at zero, so :math:`\mu_\theta(o) = \tanh(0) = 0` and the
+untrained policy *is* the nominal controller (Silver et al. 2018 do the same). The
+critic then first learns Q around a behaviour that already reaches the goals, and
+exploration noise explores around it rather than around a random network's output,
+which on a task asking for precision (a goal radius of a few agent radii) is far from
+any goal. The first actor-loss gradient reaches only that last layer (the hidden
+layers' gradients pass through its zero weights); once it has moved, all of
+:math:`\theta` learns. Without it a fresh actor adds a random offset to the nominal.
+
+**Scale** :math:`s` (``residual_scale``): the correction moves each action component
+by at most :math:`s`. Where the nominal action saturates at the box's edge, an
+:math:`s` below the box's width cannot reverse it, only soften it; the box's width
+gives the correction full authority. The clip has no gradient where it is active:
+there the policy regulariser on the pre-tanh output (``write_preactivation``) is what
+pulls a correction pushing further out back toward zero.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_safe_marl.envs.scripted import go_to_goal_action
+    >>> actor = make_residual_actor(24, 2, n_agents=8, share_params=True)
+    >>> td = TensorDict(
+    ...     {"agents": {"observation": torch.randn(4, 8, 24), "position": torch.randn(4, 8, 2),
+    ...                 "velocity": torch.randn(4, 8, 2), "goal": torch.randn(4, 8, 2)}},
+    ...     batch_size=[4],
+    ... )
+    >>> action = actor(td)["agents", "action"]  # untrained: the nominal controller's
+    >>> agents = td["agents"]
+    >>> torch.equal(action, go_to_goal_action(agents["position"], agents["velocity"], agents["goal"]))
+    True
 """
 
 from __future__ import annotations
@@ -106,29 +138,10 @@ def make_residual_actor(
 ) -> TensorDictSequential:
     r"""The residual actor :math:`a = \mathrm{clip}(\pi_0(p, v, g) + s\,\mu_\theta(o), -1, 1)`.
 
-    :math:`\mu_\theta` is :func:`~torchrl_safe_marl.modules.make_actor`'s actor (shared or
-    per-agent :class:`~torchrl_safe_marl.modules.AgentMLP`, tanh output), here writing the
-    correction to ``(group, correction_key)``; :class:`ResidualAction` adds it to the PD
-    go-to-goal action of the state and writes ``(group, action_key)``. The action must be
-    a force in the world's axes in ``[-1, 1]^D``, as the nominal controller's is (the
-    ``swarm`` scenario's ``action_format: force``).
-
-    **Zero initialisation** (``zero_init=True``, the default): the last layer of
-    :math:`\mu_\theta` starts at zero, so :math:`\mu_\theta(o) = \tanh(0) = 0` and the
-    untrained policy *is* the nominal controller (Silver et al. 2018 do the same). The
-    critic then first learns Q around a behaviour that already reaches the goals, and
-    exploration noise explores around it rather than around a random network's output,
-    which on a task asking for precision (a goal radius of a few agent radii) is far from
-    any goal. The first actor-loss gradient reaches only that last layer (the hidden
-    layers' gradients pass through its zero weights); once it has moved, all of
-    :math:`\theta` learns. Without it a fresh actor adds a random offset to the nominal.
-
-    **Scale** :math:`s` (``residual_scale``): the correction moves each action component
-    by at most :math:`s`. Where the nominal action saturates at the box's edge, an
-    :math:`s` below the box's width cannot reverse it, only soften it; the box's width
-    gives the correction full authority. The clip has no gradient where it is active:
-    there the policy regulariser on the pre-tanh output (``write_preactivation``) is what
-    pulls a correction pushing further out back toward zero.
+    :math:`\mu_\theta` is :func:`~torchrl_safe_marl.modules.make_actor`'s actor, writing
+    ``(group, correction_key)``; :class:`ResidualAction` adds it to the go-to-goal action
+    of the state. The action is a force in the world's axes in ``[-1, 1]^D``, as the
+    nominal controller's (the ``swarm`` scenario's ``action_format: force``).
 
     Args:
         n_agent_inputs (int): observation size ``O`` of one agent.
@@ -137,12 +150,10 @@ def make_residual_actor(
 
     Keyword Args:
         group (str): the agent group of the keys. Defaults to ``"agents"``.
-        position_gain (float): the nominal controller's :math:`k_p`. Defaults to
-            :data:`~torchrl_safe_marl.envs.scripted.POSITION_GAIN`.
-        velocity_gain (float): its :math:`k_d`. Defaults to
-            :data:`~torchrl_safe_marl.envs.scripted.VELOCITY_GAIN`.
+        position_gain, velocity_gain (float): the nominal controller's :math:`k_p`, :math:`k_d`.
+            Default to the scripted controller's ``POSITION_GAIN``, ``VELOCITY_GAIN``.
         residual_scale (float): :math:`s`. Defaults to ``1.0``.
-        zero_init (bool): start :math:`\mu_\theta`'s last layer at zero (above).
+        zero_init (bool): start :math:`\mu_\theta`'s last layer at zero (module docstring).
             Defaults to ``True``.
         share_params, num_cells, activation_class, layer_norm, write_preactivation,
         observation_key, preactivation_key, device: as for
@@ -154,37 +165,14 @@ def make_residual_actor(
             that is not written out. Defaults to ``"action_correction"``.
 
     Returns:
-        a :class:`~tensordict.nn.TensorDictSequential` reading ``(group, observation_key)``,
-        ``(group, "position")``, ``(group, "velocity")`` and ``(group, "goal")`` and writing
-        ``(group, action_key)`` (and ``(group, preactivation_key)`` with
-        ``write_preactivation=True``); its parameters are :math:`\mu_\theta`'s.
+        a :class:`~tensordict.nn.TensorDictSequential` reading ``(group, observation_key)``
+        and the state ``(group, "position" | "velocity" | "goal")``, writing ``(group,
+        action_key)`` (and ``(group, preactivation_key)`` with ``write_preactivation``).
 
     Raises:
-        ValueError: an action spec whose bounds are not ``[-1, 1]``, or a gain or scale
-            out of range.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_safe_marl.envs.scripted import go_to_goal_action
-        >>> actor = make_residual_actor(24, 2, n_agents=8, share_params=True)
-        >>> td = TensorDict(
-        ...     {"agents": {"observation": torch.randn(4, 8, 24), "position": torch.randn(4, 8, 2),
-        ...                 "velocity": torch.randn(4, 8, 2), "goal": torch.randn(4, 8, 2)}},
-        ...     batch_size=[4],
-        ... )
-        >>> action = actor(td)["agents", "action"]  # untrained: the nominal controller's
-        >>> agents = td["agents"]
-        >>> torch.equal(action, go_to_goal_action(agents["position"], agents["velocity"], agents["goal"]))
-        True
+        ValueError: an action spec whose bounds are not ``[-1, 1]``; a gain or scale out of range.
     """
-    if action_spec is not None:
-        low, high = action_bounds_from_spec(action_spec)
-        if not (bool((low == -1).all()) and bool((high == 1).all())):
-            raise ValueError(
-                "a residual actor acts on top of the go-to-goal controller, whose action is a "
-                f"force in [-1, 1]^D; the action spec's bounds are [{low.min():g}, {high.max():g}]"
-            )
+    _check_unit_box(action_spec)
     correction = make_actor(
         n_agent_inputs,
         n_agent_actions,
@@ -201,22 +189,47 @@ def make_residual_actor(
         device=device,
     )
     if zero_init:
-        mlp = next(module for module in correction.modules() if isinstance(module, AgentMLP))
-        last = mlp.layers[-1]
-        with torch.no_grad():
-            last.weight.zero_()
-            last.bias.zero_()
-    state = [(group, name) for name in RESIDUAL_STATE_KEYS]
-    action = (group, action_key)
-    selected_out_keys: list[NestedKey] = [action]
-    if write_preactivation:
-        selected_out_keys.append((group, preactivation_key))
-    return TensorDictSequential(
-        correction,
-        TensorDictModule(
-            ResidualAction(position_gain, velocity_gain, residual_scale),
-            in_keys=[*state, (group, correction_key)],
-            out_keys=[action],
-        ),
-        selected_out_keys=selected_out_keys,
+        _zero_last_layer(correction)
+    combine = ResidualAction(position_gain, velocity_gain, residual_scale)
+    also_written: list[NestedKey] = [(group, preactivation_key)] if write_preactivation else []
+    return _add_nominal(correction, combine, group, action_key, correction_key, also_written)
+
+
+def _add_nominal(
+    correction: TensorDictSequential,
+    combine: ResidualAction,
+    group: str,
+    action_key: str,
+    correction_key: str,
+    also_written: list[NestedKey],
+) -> TensorDictSequential:
+    """The correction actor followed by ``combine`` of the state and the correction,
+    writing ``(group, action_key)`` and the ``also_written`` entries of the correction."""
+    module = TensorDictModule(
+        combine,
+        in_keys=[*[(group, name) for name in RESIDUAL_STATE_KEYS], (group, correction_key)],
+        out_keys=[(group, action_key)],
     )
+    selected_out_keys: list[NestedKey] = [(group, action_key), *also_written]
+    return TensorDictSequential(correction, module, selected_out_keys=selected_out_keys)
+
+
+def _check_unit_box(action_spec: TensorSpec | None) -> None:
+    """Raise ``ValueError`` unless the spec's bounds are the nominal action's, ``[-1, 1]``."""
+    if action_spec is None:
+        return
+    low, high = action_bounds_from_spec(action_spec)
+    if not (bool((low == -1).all()) and bool((high == 1).all())):
+        raise ValueError(
+            "a residual actor acts on top of the go-to-goal controller, whose action is a "
+            f"force in [-1, 1]^D; the action spec's bounds are [{low.min():g}, {high.max():g}]"
+        )
+
+
+def _zero_last_layer(actor: TensorDictSequential) -> None:
+    """Set the weight and bias of the last layer of the actor's :class:`AgentMLP` to zero."""
+    mlp = next(module for module in actor.modules() if isinstance(module, AgentMLP))
+    last = mlp.layers[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
