@@ -1,4 +1,16 @@
-"""Deterministic multi-agent actors μ_i(o_i) built from :class:`~torchrl_safe_marl.modules.AgentMLP`."""
+r"""Deterministic multi-agent actors μ_i(o_i) on a :class:`~torchrl_safe_marl.modules.AgentMLP`.
+
+Each agent's actor is an MLP on its own observation followed by a tanh,
+
+.. math::
+    u_i = \mathrm{MLP}_{\theta_i}(o_i), \qquad
+    a_i = \mathrm{low} + (\mathrm{high} - \mathrm{low}) \frac{\tanh(u_i) + 1}{2},
+
+which is :math:`a_i = \tanh(u_i) \in [-1, 1]^A` when no action spec is given. The
+agents are evaluated together by one :class:`~torchrl_safe_marl.modules.AgentMLP`, so
+an actor maps ``(group, "observation")`` of shape ``[*, N, O]`` to ``(group, "action")``
+of shape ``[*, N, A]``.
+"""
 
 from __future__ import annotations
 
@@ -74,18 +86,6 @@ def make_actor(
 ) -> TensorDictSequential:
     r"""Builds deterministic per-agent (or shared-parameter) actors :math:`a_i = \mu_{\theta_i}(o_i)`.
 
-    Each agent's actor is an MLP on its own observation followed by a tanh,
-
-    .. math::
-        u_i = \mathrm{MLP}_{\theta_i}(o_i), \qquad
-        a_i = \mathrm{low} + (\mathrm{high} - \mathrm{low}) \frac{\tanh(u_i) + 1}{2},
-
-    which is :math:`a_i = \tanh(u_i) \in [-1, 1]^A` when no ``action_spec`` is
-    given. The agents are evaluated together by an
-    :class:`~torchrl_safe_marl.modules.AgentMLP`, so the module
-    maps ``(group, "observation")`` of shape ``[*, N, O]`` to ``(group, "action")``
-    of shape ``[*, N, A]``.
-
     Args:
         n_agent_inputs (int): observation size ``O`` of one agent.
         n_agent_actions (int): action size ``A`` of one agent.
@@ -99,28 +99,25 @@ def make_actor(
         num_cells (int or sequence of int): hidden layer sizes. Defaults to ``(64, 64)``
             (Lowe et al. 2017).
         activation_class (type): hidden activation. Defaults to :class:`~torch.nn.ReLU`.
-        layer_norm (bool): put a layer norm (:class:`~torchrl_safe_marl.modules.AgentLayerNorm`) after every hidden
-            linear layer (before its activation), as parameter-space noise needs
+        layer_norm (bool): a :class:`~torchrl_safe_marl.modules.AgentLayerNorm` after every
+            hidden linear layer (before its activation), as parameter-space noise needs
             (Plappert et al. 2017, §3). Defaults to ``False``.
         action_spec (TensorSpec, optional): a bounded action spec; the tanh output
             is rescaled to its bounds (see :func:`action_bounds_from_spec`).
             Defaults to ``None`` (actions in ``[-1, 1]``).
-        write_preactivation (bool): also write the pre-tanh output :math:`u_i` to
-            ``(group, preactivation_key)``; :class:`~torchrl_safe_marl.objectives.MADDPGLoss`
-            reads it for its policy regularizer ``policy_reg_coef * mean(u²)``.
-            Defaults to ``False``.
+        write_preactivation (bool): also write the pre-tanh output :math:`u_i` to ``(group,
+            preactivation_key)``, which :class:`~torchrl_safe_marl.objectives.MADDPGLoss`'s
+            policy regularizer ``policy_reg_coef * mean(u²)`` reads. Defaults to ``False``.
         observation_key (str): leaf name of the observation. Defaults to ``"observation"``.
         action_key (str): leaf name of the action. Defaults to ``"action"``.
         preactivation_key (str): leaf name of the pre-tanh output. Defaults to ``"action_preact"``.
         device (torch.device, optional): where to build the parameters.
 
     Returns:
-        a :class:`~tensordict.nn.TensorDictSequential` reading ``(group, observation_key)``
-        and writing ``(group, action_key)`` (and ``(group, preactivation_key)`` when
-        ``write_preactivation=True``).
+        a :class:`~tensordict.nn.TensorDictSequential` reading ``(group, observation_key)``,
+        writing ``(group, action_key)`` (and ``(group, preactivation_key)``, if asked).
 
     Examples:
-        >>> import torch
         >>> from tensordict import TensorDict
         >>> actor = make_actor(18, 5, n_agents=3, layer_norm=True, write_preactivation=True)
         >>> td = TensorDict({("agents", "observation"): torch.randn(4, 3, 18)}, batch_size=[4])
@@ -139,20 +136,27 @@ def make_actor(
         layer_norm=layer_norm,
         device=device,
     )
-    observation = (group, observation_key)
     preactivation = (group, preactivation_key)
     action = (group, action_key)
+    low, high = _tanh_bounds(action_spec, device)
+    selected_out_keys: list[NestedKey] = (
+        [action, preactivation] if write_preactivation else [action]
+    )
+    return TensorDictSequential(
+        TensorDictModule(mlp, in_keys=[(group, observation_key)], out_keys=[preactivation]),
+        TanhModule(in_keys=[preactivation], out_keys=[action], low=low, high=high),
+        selected_out_keys=selected_out_keys,
+    )
+
+
+def _tanh_bounds(
+    action_spec: TensorSpec | None, device: torch.device | str | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The bounds the tanh output is rescaled to: the spec's, else ``[-1, 1]``, on ``device``."""
     if action_spec is not None:
         low, high = action_bounds_from_spec(action_spec)
     else:
         low, high = -torch.ones(()), torch.ones(())
     if device is not None:
         low, high = low.to(device), high.to(device)
-    selected_out_keys: list[NestedKey] = [action]
-    if write_preactivation:
-        selected_out_keys.append(preactivation)
-    return TensorDictSequential(
-        TensorDictModule(mlp, in_keys=[observation], out_keys=[preactivation]),
-        TanhModule(in_keys=[preactivation], out_keys=[action], low=low, high=high),
-        selected_out_keys=selected_out_keys,
-    )
+    return low, high
