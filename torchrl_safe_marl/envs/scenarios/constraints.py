@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -124,114 +125,192 @@ def collision_constraints(
         (+ 2·D)`` columns, ordered: agents (nearest first), obstacles (nearest
         first), walls (``+x, −x, +y, −y, …``).
     """
-    n_agents, num_envs, dim_p = world.n_agents, world.num_envs, world.dim_p
+    n_agents = world.n_agents
     obstacle_idx = np.zeros(0, dtype=int) if obstacle_idx is None else np.asarray(obstacle_idx)
     neighbour_count("n_constraint_agents", n_constraint_agents, n_agents - 1)
     neighbour_count("n_constraint_obstacles", n_constraint_obstacles, len(obstacle_idx))
     # Computed batch-last, [N, …, B], the layout of the world's state: numpy's loops then
     # run along the batch. The results are [B, N, …] views.
-    q = stopping_points(world).transpose(1, 2, 0)  # [E, D, B]
-    q_agents = q[:n_agents]  # [N, D, B]
-    p_next = next_positions(world).transpose(1, 2, 0)  # [E, D, B]
-    radius = world.entities.size
-    # ∂q'/∂a = dt²/(m·d) · ∂F/∂a: [B, N, D, A], or for F = g·a the factor g_q [N]
-    gain = world.dt**2 / (world.entities.mass[:n_agents] * world.damping)  # [N]
-    dq_da = dq_gain = None
-    if force_jacobian is not None and np.ndim(force_jacobian) <= 1:
-        dq_gain = gain * force_jacobian  # [N]
-    elif force_jacobian is not None:
-        dq_da = gain[None, :, None, None] * force_jacobian
-
-    # blocks of k constraints: values and partners [N, k, B], ∂c/∂q_i [N, k, D, B]
-    values, directions, partners = [], [], []
-
-    def add_pairs(others: np.ndarray, count: int, allowed: np.ndarray | None) -> None:
-        if count == 0:
-            return
-        if allowed is not None and use_tree(n_agents, world.neighbour_search):
-            # the nearest partners from k-d trees, their pair quantities computed alone
-            partner = nearest_path_partners(world, count, allowed)  # [N, count, B]
-            envs = np.arange(num_envs)
-            start = [p_next[:n_agents, None, d] - p_next[partner, d, envs] for d in range(dim_p)]
-            path = [q_agents[:, None, d] - q[partner, d, envs] - r for d, r in enumerate(start)]
-            near_along, near_length, near_dist = _closest_on_paths(start, path)
-            near_start, near_path = start, path
-            clearance = radius[:n_agents, None, None] + radius[partner] + margin
-            nearest = None
-        else:
-            # each pair's relative coasting path, from r⁺ = p⁺_i − p⁺_o to r_q = q_i − q_o: [N, M, B]
-            p_others, q_others = p_next[as_slice(others)], q[as_slice(others)]  # [M, D, B]
-            start = [p_next[:n_agents, None, d] - p_others[None, :, d] for d in range(dim_p)]
-            path = [q_agents[:, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
-            along, length, dist = _closest_on_paths(start, path)
-            if allowed is not None:
-                dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
-            nearest = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [N, count, B]
-            # the nearest partners' entries, gathered by a flat take of (i·M + m)·B + b from [N, M, B]
-            flat = (np.arange(n_agents)[:, None, None] * dist.shape[1] + nearest) * num_envs
-            flat += np.arange(num_envs)
-            near_dist = np.take(dist, flat)  # [N, count, B]
-            near_along, near_length = np.take(along, flat), np.take(length, flat)
-            near_start = [np.take(r, flat) for r in start]
-            near_path = [np.take(v, flat) for v in path]
-            partner = np.take(others, nearest)
-            clearance = radius[:n_agents, None, None] + np.take(radius[others], nearest) + margin
-        value = clearance - near_dist
-        # During the step the pair covers the first fraction d of its path, so at s′ the
-        # closest point is the one at σ = max(τ, d), and it moves with σ of the stopping
-        # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖. A pair at rest has a
-        # one-point path, whose distance moves with the stopping point's when the pair
-        # approaches (σ = 1: the side of the kink that a move towards the partner is on).
-        sigma = np.where(near_length > 0, np.maximum(near_along, world.damping), 1.0)
-        moved = [r + sigma * v for r, v in zip(near_start, near_path)]
-        scale = sigma / np.maximum(np.sqrt(squared_norm(moved)), _EPS)
-        direction = np.stack([-scale * x for x in moved], axis=2)
-        if allowed is None:
-            partners.append(np.full(partner.shape, -1))
-        elif allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
-            partners.append(partner)
-        else:
-            absent = ~allowed[np.arange(n_agents)[:, None, None], partner]
-            value = np.where(absent, ABSENT_VALUE, value)
-            direction = np.where(absent[:, :, None], 0.0, direction)
-            partners.append(np.where(absent, -1, partner))
-        values.append(value)
-        directions.append(direction)
-
+    paths = _Paths(
+        world,
+        q=stopping_points(world).transpose(1, 2, 0),  # [E, D, B]
+        p_next=next_positions(world).transpose(1, 2, 0),  # [E, D, B]
+        margin=margin,
+    )
     allowed = ~np.eye(n_agents, dtype=bool)  # [N, N]
     if agent_pairs is not None:
         allowed &= np.asarray(agent_pairs, dtype=bool)
-    add_pairs(np.arange(n_agents), n_constraint_agents, allowed)
-    add_pairs(obstacle_idx, n_constraint_obstacles, None)
+    blocks: list[_Block] = []
+    if n_constraint_agents > 0:
+        blocks.append(_pair_block(paths, np.arange(n_agents), n_constraint_agents, allowed))
+    if n_constraint_obstacles > 0:
+        blocks.append(_pair_block(paths, obstacle_idx, n_constraint_obstacles, None))
     if boundary is not None:
-        walls = _wall_normals(dim_p)  # [2·D, D]
-        half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (dim_p,)), 2)
-        signed = np.empty((n_agents, 2 * dim_p, num_envs))  # walls · q_i: +q_x, −q_x, …
-        signed[:, 0::2] = q_agents
-        signed[:, 1::2] = -q_agents
-        values.append(signed + radius[:n_agents, None, None] - half_width[:, None])
-        directions.append(np.broadcast_to(walls[..., None], (n_agents, *walls.shape, num_envs)))
-        partners.append(np.full(signed.shape, -1))
+        blocks.append(_wall_block(paths, boundary))
+    return _assembled(world, blocks, *_stopping_point_gains(world, force_jacobian))
 
-    if not values:
+
+class _Paths(NamedTuple):
+    """The entities' coasting paths, batch-last, and the clearance margin."""
+
+    world: World
+    q: np.ndarray  # [E, D, B] stopping points
+    p_next: np.ndarray  # [E, D, B] next positions
+    margin: float
+
+
+class _Nearest(NamedTuple):
+    """Each agent's nearest partners and their pairs' relative paths, ``[N, k, B]``."""
+
+    partner: np.ndarray  # entity indices
+    clearance: np.ndarray  # r_i + r_o + margin
+    dist: np.ndarray  # ‖x(τ)‖
+    along: np.ndarray  # τ
+    length: np.ndarray  # ‖v‖²
+    start: list[np.ndarray]  # r⁺ = p⁺_i − p⁺_o, per coordinate
+    path: list[np.ndarray]  # v = r_q − r⁺, per coordinate
+
+
+# a block of k constraints: values and partners [N, k, B], ∂c/∂q_i [N, k, D, B]
+_Block = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _stopping_point_gains(
+    world: World, force_jacobian: np.ndarray | float | None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``∂q'/∂a = dt²/(m·d) · ∂F/∂a`` ``[B, N, D, A]``, or for ``F = g·a`` the factor
+    ``g_q`` ``[N]``, as ``(dq_da, dq_gain)`` (the other ``None``; both without a jacobian)."""
+    gain = world.dt**2 / (world.entities.mass[: world.n_agents] * world.damping)  # [N]
+    if force_jacobian is not None and np.ndim(force_jacobian) <= 1:
+        return None, gain * force_jacobian  # [N]
+    if force_jacobian is not None:
+        return gain[None, :, None, None] * force_jacobian, None
+    return None, None
+
+
+def _pair_block(
+    paths: _Paths, others: np.ndarray, count: int, allowed: np.ndarray | None
+) -> _Block:
+    """Each agent's constraints against its ``count`` nearest of ``others`` by coasting
+    path (``allowed`` ``[N, N]``: which agents it may pair with; ``None`` for obstacles)."""
+    world = paths.world
+    n_agents = world.n_agents
+    if allowed is not None and use_tree(n_agents, world.neighbour_search):
+        near = _nearest_from_trees(paths, count, allowed)
+    else:
+        near = _nearest_of_all(paths, others, count, allowed)
+    value = near.clearance - near.dist
+    # During the step the pair covers the first fraction d of its path, so at s′ the
+    # closest point is the one at σ = max(τ, d), and it moves with σ of the stopping
+    # point's displacement: ∂c(s′)/∂q′_i = −σ · x(σ)/‖x(σ)‖. A pair at rest has a
+    # one-point path, whose distance moves with the stopping point's when the pair
+    # approaches (σ = 1: the side of the kink that a move towards the partner is on).
+    sigma = np.where(near.length > 0, np.maximum(near.along, world.damping), 1.0)
+    moved = [r + sigma * v for r, v in zip(near.start, near.path)]
+    scale = sigma / np.maximum(np.sqrt(squared_norm(moved)), _EPS)
+    direction = np.stack([-scale * x for x in moved], axis=2)
+    partner = near.partner
+    if allowed is None:
+        return value, direction, np.full(partner.shape, -1)
+    if allowed.sum(axis=1).min() >= count:  # every slot has an allowed partner
+        return value, direction, partner
+    absent = ~allowed[np.arange(n_agents)[:, None, None], partner]
+    return (
+        np.where(absent, ABSENT_VALUE, value),
+        np.where(absent[:, :, None], 0.0, direction),
+        np.where(absent, -1, partner),
+    )
+
+
+def _nearest_from_trees(paths: _Paths, count: int, allowed: np.ndarray) -> _Nearest:
+    """The nearest allowed agents from k-d trees, their pair quantities computed alone."""
+    world = paths.world
+    n_agents, q, p_next = world.n_agents, paths.q, paths.p_next
+    radius = world.entities.size
+    partner = nearest_path_partners(world, count, allowed)  # [N, count, B]
+    envs = np.arange(world.num_envs)
+    start = [p_next[:n_agents, None, d] - p_next[partner, d, envs] for d in range(world.dim_p)]
+    path = [q[:n_agents, None, d] - q[partner, d, envs] - r for d, r in enumerate(start)]
+    along, length, dist = _closest_on_paths(start, path)
+    clearance = radius[:n_agents, None, None] + radius[partner] + paths.margin
+    return _Nearest(partner, clearance, dist, along, length, start, path)
+
+
+def _nearest_of_all(
+    paths: _Paths, others: np.ndarray, count: int, allowed: np.ndarray | None
+) -> _Nearest:
+    """The nearest of ``others`` from every pair's relative coasting path, from
+    ``r⁺ = p⁺_i − p⁺_o`` to ``r_q = q_i − q_o``, ``[N, M, B]``."""
+    world = paths.world
+    n_agents, num_envs, q, p_next = world.n_agents, world.num_envs, paths.q, paths.p_next
+    radius = world.entities.size
+    p_others, q_others = p_next[as_slice(others)], q[as_slice(others)]  # [M, D, B]
+    start = [p_next[:n_agents, None, d] - p_others[None, :, d] for d in range(world.dim_p)]
+    path = [q[:n_agents, None, d] - q_others[None, :, d] - r for d, r in enumerate(start)]
+    along, length, dist = _closest_on_paths(start, path)
+    if allowed is not None:
+        dist[~allowed] = np.inf  # no self-pairs, no excluded pairs
+    nearest = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [N, count, B]
+    # the nearest partners' entries, gathered by a flat take of (i·M + m)·B + b from [N, M, B]
+    flat = (np.arange(n_agents)[:, None, None] * dist.shape[1] + nearest) * num_envs
+    flat += np.arange(num_envs)
+    return _Nearest(
+        partner=np.take(others, nearest),
+        clearance=radius[:n_agents, None, None] + np.take(radius[others], nearest) + paths.margin,
+        dist=np.take(dist, flat),  # [N, count, B]
+        along=np.take(along, flat),
+        length=np.take(length, flat),
+        start=[np.take(r, flat) for r in start],
+        path=[np.take(v, flat) for v in path],
+    )
+
+
+def _wall_block(paths: _Paths, boundary: float | Sequence[float]) -> _Block:
+    """The ``2·D`` wall constraints ``±q_d + r − L`` of each agent (walls ``+x, −x, …``)."""
+    world = paths.world
+    n_agents, num_envs, dim_p = world.n_agents, world.num_envs, world.dim_p
+    q_agents = paths.q[:n_agents]  # [N, D, B]
+    walls = _wall_normals(dim_p)  # [2·D, D]
+    half_width = np.repeat(np.broadcast_to(np.asarray(boundary, float), (dim_p,)), 2)
+    signed = np.empty((n_agents, 2 * dim_p, num_envs))  # walls · q_i: +q_x, −q_x, …
+    signed[:, 0::2] = q_agents
+    signed[:, 1::2] = -q_agents
+    return (
+        signed + world.entities.size[:n_agents, None, None] - half_width[:, None],
+        np.broadcast_to(walls[..., None], (n_agents, *walls.shape, num_envs)),
+        np.full(signed.shape, -1),
+    )
+
+
+def _assembled(
+    world: World, blocks: list[_Block], dq_da: np.ndarray | None, dq_gain: np.ndarray | None
+) -> Constraints:
+    """The blocks side by side as :class:`Constraints` ``[B, N, K]``, their jacobians
+    ``∂c/∂a = ∂c/∂q_i · ∂q'/∂a`` (``None`` without ``dq_da`` or ``dq_gain``)."""
+    n_agents, num_envs = world.n_agents, world.num_envs
+    if not blocks:
         empty = np.zeros((num_envs, n_agents, 0))
-        n_actions = dim_p if dq_gain is not None else None if dq_da is None else dq_da.shape[-1]
+        n_actions = (
+            world.dim_p if dq_gain is not None else None if dq_da is None else dq_da.shape[-1]
+        )
         jac = None if n_actions is None else np.zeros((num_envs, n_agents, 0, n_actions))
         return Constraints(empty, jac, empty.astype(np.int64))
-
-    def joined(parts: list[np.ndarray]) -> np.ndarray:
-        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
-
-    value = joined(values).transpose(2, 0, 1)  # [B, N, K]
-    direction = joined(directions)  # [N, K, D, B]
+    values, directions, partners = (list(parts) for parts in zip(*blocks))
+    value = _joined(values).transpose(2, 0, 1)  # [B, N, K]
+    direction = _joined(directions)  # [N, K, D, B]
     if dq_gain is not None:  # ∂c/∂a = ∂c/∂q_i · g_q, [B, N, K, D = A]
         jacobian = (direction * dq_gain[:, None, None, None]).transpose(3, 0, 1, 2)
     elif dq_da is not None:
         jacobian = np.einsum("nkdb,bnda->bnka", direction, dq_da)
     else:
         jacobian = None
-    partner = joined(partners).transpose(2, 0, 1).astype(np.int64)  # [B, N, K]
+    partner = _joined(partners).transpose(2, 0, 1).astype(np.int64)  # [B, N, K]
     return Constraints(value, jacobian, partner)
+
+
+def _joined(parts: list[np.ndarray]) -> np.ndarray:
+    """Blocks ``[N, k, …]`` side by side along the constraints, ``[N, K, …]``."""
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
 def _closest_on_paths(
