@@ -1,4 +1,4 @@
-r"""Multi-agent critics :math:`Q_i`: centralized, independent and k-nearest-neighbour.
+r"""The multi-agent critic :math:`Q_i` (centralized, independent or k-nearest-neighbour).
 
 All critics share one tensordict interface, which is what
 :class:`~torchrl_safe_marl.objectives.MADDPGLoss` relies on:

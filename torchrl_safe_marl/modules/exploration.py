@@ -1,4 +1,4 @@
-r"""Exploration modules placed after a multi-agent actor: Gaussian, Ornstein–Uhlenbeck, parameter noise.
+r"""Exploration: the noise a multi-agent actor collects with, on its actions or its parameters.
 
 Every module here is a :class:`~tensordict.nn.TensorDictModuleBase` meant to
 follow the actor in a :class:`~tensordict.nn.TensorDictSequential`; it changes

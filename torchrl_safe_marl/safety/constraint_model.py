@@ -1,4 +1,4 @@
-"""Models of the constraints' jacobian in the action, ``g_k = ∂c_k(s')/∂a``.
+"""The constraint model: each constraint's jacobian in the action, ``g_k = ∂c_k(s')/∂a``.
 
 Dalal et al. (2018, arXiv 1801.08757) linearize each constraint around the current
 state (eq. 2):
