@@ -1,8 +1,9 @@
 """Cooperative navigation among static obstacles (seed 001, task 2).
 
-The landmarks of :mod:`.navigation` plus ``M`` static obstacles that collide with
-the agents: "the agents need to reach the landmarks without collision with other
-agents or obstacles. The agents do not have to occupy a specific landmark and can
+The landmarks of :mod:`.navigation` (its :class:`.LandmarkNavigation` part, which this
+scenario holds too) plus ``M`` static obstacles (an :class:`.ObstacleField` part) that
+collide with the agents: "the agents need to reach the landmarks without collision with
+other agents or obstacles. The agents do not have to occupy a specific landmark and can
 choose their own" (seed 001, §5.1). Observation of agent ``i``: the navigation
 layout followed by the obstacles::
 
@@ -42,9 +43,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_safe_marl.envs.scenarios.base import Constraints, part_attribute
-from torchrl_safe_marl.envs.scenarios.local_observation import KNNMode, pairwise_distances
-from torchrl_safe_marl.envs.scenarios.navigation import Navigation
+from torchrl_safe_marl.envs.scenarios.base import Constraints, Scenario, part_attribute
+from torchrl_safe_marl.envs.scenarios.landmark_navigation import LandmarkNavigation
+from torchrl_safe_marl.envs.scenarios.local_observation import (
+    KNNMode,
+    LocalObservation,
+    pairwise_distances,
+)
 from torchrl_safe_marl.envs.scenarios.neighbour_constraints import CollisionConstraints
 from torchrl_safe_marl.envs.scenarios.observation_layout import ObservationLayout
 from torchrl_safe_marl.envs.scenarios.obstacle_field import ObstacleField
@@ -52,8 +57,9 @@ from torchrl_safe_marl.envs.scenarios.placement import place_apart
 from torchrl_safe_marl.envs.world import World
 
 
-class Obstacles(Navigation):
-    """Cooperative navigation with static obstacles, an :class:`.ObstacleField` part.
+class Obstacles(Scenario):
+    """Cooperative navigation with static obstacles: a :class:`.LandmarkNavigation` part,
+    an :class:`.ObstacleField` part and a :class:`.CollisionConstraints` part.
 
     Args:
         n_agents: number of agents ``N`` (and of landmarks unless given).
@@ -70,11 +76,10 @@ class Obstacles(Navigation):
             (``None``: no limit).
         knn_mode: ``"compact"`` (nearest first, zero padded) or ``"masked"`` (the full
             layout, zeros for the entities not observed).
-        **navigation_kwargs: the other parameters of :class:`.Navigation`
-            (``n_landmarks``, ``local_ratio``, ``collision_penalty``, which here
-            weighs agent and obstacle collisions alike, ``agent_size``,
-            ``n_constraint_agents``, ``constraint_margin``, ``include_comm``,
-            ``terminate_on_success``, ``spawn_apart``, here ``True`` by default).
+        n_landmarks, local_ratio, collision_penalty, agent_size, n_constraint_agents,
+            constraint_margin, include_comm, terminate_on_success, spawn_apart: as in
+            :class:`.Navigation`; here ``collision_penalty`` weighs agent and obstacle
+            collisions alike and ``spawn_apart`` is ``True`` by default.
 
     Examples:
         >>> from torchrl_safe_marl.envs.scenarios import make_scenario
@@ -92,9 +97,18 @@ class Obstacles(Navigation):
     """
 
     name = "obstacles"
+    n_landmarks = part_attribute("navigation", "n_landmarks")
+    landmark_slice = part_attribute("navigation", "landmark_slice")
+    local_ratio = part_attribute("navigation", "local_ratio")
+    collision_penalty = part_attribute("navigation", "collision_penalty")
+    include_comm = part_attribute("navigation", "include_comm")
+    terminate_on_success = part_attribute("navigation", "terminate_on_success")
     n_obstacles = part_attribute("obstacles", "n_obstacles")
     obstacle_size = part_attribute("obstacles", "obstacle_size")
     obstacle_idx = part_attribute("obstacles", "idx")
+    n_constraint_agents = part_attribute("collision", "n_constraint_agents")
+    n_constraint_obstacles = part_attribute("collision", "n_constraint_obstacles")
+    constraint_margin = part_attribute("collision", "constraint_margin")
 
     def __init__(
         self,
@@ -117,21 +131,19 @@ class Obstacles(Navigation):
         radius: float | None = None,
         knn_mode: KNNMode = "compact",
     ) -> None:
-        super().__init__(
-            n_agents,
-            n_landmarks=n_landmarks,
-            local_ratio=local_ratio,
-            collision_penalty=collision_penalty,
-            agent_size=agent_size,
-            n_constraint_agents=n_constraint_agents,
-            constraint_margin=constraint_margin,
+        super().__init__(n_agents)
+        self.navigation = LandmarkNavigation(
+            self.n_agents,
+            n_landmarks,
+            local_ratio,
+            collision_penalty,
             include_comm=include_comm,
             terminate_on_success=terminate_on_success,
-            spawn_apart=spawn_apart,
-            num_agent_neighbors=num_agent_neighbors,
-            num_landmark_neighbors=num_landmark_neighbors,
-            radius=radius,
-            knn_mode=knn_mode,
+        )
+        self.agent_size = float(agent_size)
+        self.spawn_apart = spawn_apart
+        self.local_observation = LocalObservation(
+            num_agent_neighbors, num_landmark_neighbors, radius, knn_mode
         )
         # the obstacles come after the agents and the landmarks
         first = self.n_agents + self.n_landmarks
@@ -144,6 +156,7 @@ class Obstacles(Navigation):
             agent_partners=self.n_agents - 1,
             n_obstacles=self.n_obstacles,
         )
+        self._full_layout: ObservationLayout | None = None  # made by the first observation
 
     def make_world(self, num_envs: int) -> World:
         spec = self.obstacles.entity_spec(self.n_agents, self.agent_size)
@@ -163,27 +176,34 @@ class Obstacles(Navigation):
         world.pos[env_ids] = np.concatenate([agents, landmarks, obstacles], axis=1)
         world.vel[env_ids] = 0.0
 
-    def full_observation_layout(self, n_entities: int) -> ObservationLayout:
-        """Navigation's, then ``p_o − p_i`` for every obstacle."""
-        layout = super().full_observation_layout(n_entities)
-        return layout.positions(self.obstacle_idx, relative=True)
+    def observation(self, world: World) -> np.ndarray:
+        """Navigation's observation (its part's), then the obstacles' offsets."""
+        if not self.local_observation.is_full:
+            parts = self.navigation.local_observation_parts(world, self.local_observation)
+            parts.append(self.observed_obstacles(world))
+            return np.concatenate(parts, axis=-1, dtype=np.float32)
+        if self._full_layout is None:
+            layout = self.navigation.full_observation_layout(world.n_entities, self.dim_p)
+            self._full_layout = layout.positions(self.obstacle_idx, relative=True)
+        return self._full_layout.evaluate(world)
 
-    def local_observation_parts(self, world: World) -> list[np.ndarray]:
-        """Navigation's parts, then the observed obstacles' offsets."""
+    def observed_obstacles(self, world: World) -> np.ndarray:
+        """``p_o − p_i`` of the obstacles observed, as landmarks of their own kind
+        (nearest first in ``"compact"`` mode), ``[B, N, S_o·D]``."""
         obstacles, pos = world.pos[:, self.obstacle_idx], world.agent_pos  # [B, M, D], [B, N, D]
         slots = self.local_observation.landmark_slots(pairwise_distances(pos, obstacles))
         obstacle_rel = slots.offsets(obstacles, pos)  # [B, N, S_o, D]
-        obstacle_rel = obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
-        return [*super().local_observation_parts(world), obstacle_rel]
+        return obstacle_rel.reshape(world.num_envs, self.n_agents, -1)
 
     def obstacle_collisions(self, world: World) -> np.ndarray:
         """Number of obstacles each agent overlaps, ``[B, N]``."""
         return self.obstacles.collisions(world)
 
     def collisions(self, world: World) -> np.ndarray:
-        return world.memo(
-            "collisions", lambda: self.agent_collisions(world) + self.obstacle_collisions(world)
-        )
+        def compute() -> np.ndarray:
+            return self.navigation.agent_collisions(world) + self.obstacle_collisions(world)
+
+        return world.memo("collisions", compute)
 
     def constraints(self, world: World) -> Constraints:
         return self.collision.constraints(
@@ -191,13 +211,17 @@ class Obstacles(Navigation):
         )
 
     def reward(self, world: World) -> np.ndarray:
+        """Navigation's reward (its part's), less the weighted obstacle collisions."""
         penalty = self.obstacle_penalty * self.obstacle_collisions(world)  # [B, N]
-        return super().reward(world) - self.local_ratio * self.collision_penalty * penalty
+        return self.navigation.reward(world) - self.local_ratio * self.collision_penalty * penalty
 
     def info(self, world: World) -> dict[str, np.ndarray]:
-        info = super().info(world)  # its collisions: agents and obstacles
+        info = self.navigation.info(world, self.collisions(world))  # agents and obstacles
         info["obstacle_collisions"] = self.obstacle_collisions(world).astype(np.float64)
         return info
+
+    def terminated(self, world: World) -> np.ndarray:
+        return self.navigation.terminated(world)
 
     def entity_colors(self, world: World) -> np.ndarray:
         return self.obstacles.paint(super().entity_colors(world))
