@@ -44,7 +44,6 @@ from torchrl_safe_marl.envs.groups import base_env
 from torchrl_safe_marl.envs.rendering import render_frame
 from torchrl_safe_marl.envs.scripted import scripted_controller
 from torchrl_safe_marl.errors import ConfigError
-from torchrl_safe_marl.objectives import MADDPGLoss
 from torchrl_safe_marl.safety import SafetyLayer
 from torchrl_safe_marl.training import builders
 from torchrl_safe_marl.training.checkpoint import load_checkpoint
@@ -68,7 +67,6 @@ DEFAULTS = {
     "layer": None,
 }
 ACTORS = ("online", "target")
-TARGET_ACTOR_PREFIX = "target_actor_network_params."
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
@@ -110,37 +108,6 @@ def added_layer(cfg: DictConfig, env: EnvBase, layer: str, overrides: DictConfig
         )
     safety = OmegaConf.merge(safety, overrides.get("safety", {}))
     return builders.build_safety(OmegaConf.merge(cfg, {"safety": safety}), env)
-
-
-def target_actor_state(
-    state: dict, loss: torch.nn.Module, algo: str, groups: list[str]
-) -> dict[str, torch.Tensor]:
-    """The target actors' parameters in a checkpoint, keyed as the actor's state dict.
-
-    Each group's are those of the first :class:`~.MADDPGLoss` acting for it inside
-    ``loss`` (the loss itself; the Lagrangian's reward loss; ``group_losses.<group>``),
-    under ``target_actor_network_params.``; with several groups the actor is the
-    groups' actors in turn (``module.<index>.``).
-    """
-    loss_state = state.get("loss", {})
-    owners: dict[str, str] = {}
-    for name, module in loss.named_modules():
-        if isinstance(module, MADDPGLoss):
-            owners.setdefault(module.tensor_keys.action[0], f"{name}." if name else "")
-    prefixes = {
-        owners[group] + TARGET_ACTOR_PREFIX: "" if len(groups) == 1 else f"module.{index}."
-        for index, group in enumerate(groups)
-        if group in owners
-    }
-    params = {
-        renamed + key.removeprefix(prefix): value
-        for key, value in loss_state.items()
-        for prefix, renamed in prefixes.items()
-        if key.startswith(prefix)
-    }
-    if not params:
-        raise SystemExit(f"actor=target: the {algo} checkpoint has no target actor")
-    return params
 
 
 def random_policy(env: EnvBase):
@@ -382,7 +349,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     algorithm, env = experiment.algorithm, experiment.eval_env
     groups, actor = algorithm.teams, algorithm.actor
     if options.actor == "target":
-        params = target_actor_state(state, algorithm.loss, cfg.algo.name, list(algorithm.groups))
+        params = algorithm.target_actor_state(state.get("loss", {}))
+        if params is None:
+            raise SystemExit(f"actor=target: the {cfg.algo.name} checkpoint has no target actor")
         actor.load_state_dict(params)
     safety = evaluated_layer(cfg, env, options, algorithm.safety)
     checkpoint = actor if safety is None else TensorDictSequential(actor, safety)

@@ -130,6 +130,12 @@ class Algorithm(ABC):
         """Scalars of the algorithm to log for one round (e.g. the exploration scale)."""
         return {}
 
+    def target_actor_state(self, loss_state: dict[str, Any]) -> dict[str, torch.Tensor] | None:
+        """The target actors' parameters in ``loss_state`` (a checkpoint's ``"loss"``),
+        keyed as :attr:`actor`'s state dict; ``None`` for an algorithm without target
+        actors (what ``evaluate actor=target`` loads)."""
+        return None
+
     def state_dict(self) -> dict[str, Any]:
         """The networks, exploration state and optimisers, as a checkpoint stores them."""
         return {

@@ -228,6 +228,34 @@ class MADDPG(Algorithm):
                 **params,
             )
 
+    def target_actor_state(self, loss_state: dict) -> dict[str, torch.Tensor] | None:
+        """The target actors of ``loss_state``, keyed as :attr:`actor`'s state dict.
+
+        Each group's are those of the first :class:`~.MADDPGLoss` acting for it inside
+        :attr:`loss` (the loss itself; the Lagrangian's reward loss;
+        ``group_losses.<group>``), under ``target_actor_network_params.``; with several
+        groups the actor is the groups' actors in turn (``module.<index>.``).
+        """
+        owners: dict[str, str] = {}
+        for name, module in self.loss.named_modules():
+            if isinstance(module, MADDPGLoss):
+                owners.setdefault(module.tensor_keys.action[0], f"{name}." if name else "")
+        groups = list(self.groups)
+        prefixes = {
+            f"{owners[group]}target_actor_network_params.": (
+                "" if len(groups) == 1 else f"module.{index}."
+            )
+            for index, group in enumerate(groups)
+            if group in owners
+        }
+        params = {
+            renamed + key.removeprefix(prefix): value
+            for key, value in loss_state.items()
+            for prefix, renamed in prefixes.items()
+            if key.startswith(prefix)
+        }
+        return params or None
+
     @classmethod
     def replay_keys(cls, groups: dict[str, Agents], *, residual: bool = False) -> list:
         """Observation, action (and positions for the KNN critic), reward and done flags
