@@ -60,6 +60,7 @@ def pair_constraints(
     max_speed: float,
     horizon: float,
     lag: float,
+    step: float,
     steps: int = 8,
 ) -> PairConstraints:
     """Each drone's constraints against its ``n_constraints`` nearest drones (module docstring).
@@ -101,5 +102,9 @@ def pair_constraints(
     at = closest[rows, partner]  # [N, K]
     near = nearest[rows, partner]  # [N, K]
     direction = path[rows, partner, at, :2] / np.maximum(near, _EPS)[..., None]  # [N, K, 2]
-    command_gain = max_speed * (times[at] - drift[at])  # [N, K]
+    # one step of u_i moves p_i by (dt − b(dt))·u_i and v_i by e·u_i, e = 1 − e^{−dt/τ},
+    # so the braking path's point at t* by (dt − b(dt) + b(t*)·e)·u_i
+    response = 1.0 - np.exp(-step / lag) if lag > 0 else 1.0
+    step_drift = braking_drift(np.array(step), lag)
+    command_gain = max_speed * (step - step_drift + drift[at] * response)  # [N, K]
     return PairConstraints(clearance - near, -command_gain[..., None] * direction, partner)

@@ -150,6 +150,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         if lag < 0:
             raise ValueError(f"lag must be non-negative, got {lag}")
         self.horizon = _positive("horizon", horizon)
+        self.dt = 1.0 / int(agent_hz)
         self.lag = float(lag)
         super().__init__(
             start_pos=np.zeros((n_agents, 3)),
@@ -281,6 +282,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             self.max_speed,
             self.horizon,
             self.lag,
+            self.dt,
         )
 
     def _goal_distance(self) -> np.ndarray:
