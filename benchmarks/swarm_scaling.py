@@ -9,8 +9,14 @@ method flies the same worlds (the same initial states and goals):
 
 * ``go-to-goal``: the PD controller of :mod:`torchrl_safe_marl.envs.scripted`;
 * ``go-to-goal + layer``: the same behind the analytic safety layer (``conf/safety/layer.yaml``
-  with ``--layer-margin``, 0.05: at 0.02 a dense crowd pinned against its neighbours
-  keeps grazing them within the linearization's error);
+  with ``--layer-rho`` and ``--layer-margin``; on ``swarm`` by default those of
+  ``conf/experiment/swarm_scaling.yaml``, ``rho = 1e4`` and ``margin = 0.01``, on ``uav``
+  ``conf/safety/layer.yaml``'s ``rho = 100`` with ``margin = 0.05``). The slack penalty must exceed the multipliers of
+  the hard projection for the soft one to equal it (an exact penalty): a swarm
+  constraint moves by ``|g| = σ·dt²·accel/(m·d)``, 0.0018 to 0.018 per unit of action,
+  so a full correction needs ``λ ≈ |a − ã|/|g|`` up to about 1,600; at the default
+  ``rho = 100`` the layer stopped correcting at ``rho·|g|`` (0.18 of the action for a
+  pair in near contact) and paid slack instead, and dense crowds grazed;
 * ``ORCA``: RVO2 through ``pyrvo`` (``pip install ".[orca]"``), its velocity tracked by a
   proportional force controller in our world (:class:`~torchrl_safe_marl.envs.orca.ORCAController`);
 * for each ``--checkpoints`` group (a name and its runs, one per training seed): the
@@ -47,6 +53,10 @@ from torchrl_safe_marl.training.metrics import evaluation_rollout, first_episode
 PROTOCOL = {"max_steps": 256}  # GCBF+: 256 steps (of dt = 0.03 on swarm)
 SWARM_PROTOCOL = {"max_travel": 2.0, "agent_size": 0.05, "min_separation": 0.2, "goal_radius": 0.1}
 NOMINAL = {"swarm": "go-to-goal", "uav": "target-seeking"}  # the scripted controllers
+# The layer of every "+ layer" row, by scenario (``--layer-margin``/``--layer-rho`` override):
+# the swarm's, conf/experiment/swarm_scaling.yaml's (rho above the hard multipliers of its
+# small jacobians, module docstring); the UAV's, conf/safety/layer.yaml's rho with margin 0.05.
+LAYER = {"swarm": {"margin": 0.01, "rho": 1e4}, "uav": {"margin": 0.05, "rho": 100.0}}
 AGENT_STEPS_PER_BATCH = 256  # worlds × agents of one evaluation batch (one world from N = 256)
 
 
@@ -78,12 +88,13 @@ def default_config(scenario: str) -> DictConfig:
     return OmegaConf.merge(cfg, {"run_dir": "unused"})
 
 
-def analytic_layer(cfg: DictConfig, env, margin: float) -> TensorDictModuleBase:
+def analytic_layer(cfg: DictConfig, env, margin: float, rho: float) -> TensorDictModuleBase:
     """The app's safety layer (``conf/safety/layer.yaml``, analytic model) for ``env``,
-    its thresholds tightened by ``margin``."""
+    its thresholds tightened by ``margin``, its slack penalised by ``rho``."""
     plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))  # any safety option
     plain.safety = compose_option("safety", "layer")
     plain.safety.margin = margin
+    plain.safety.rho = rho
     return builders.build_safety(plain, env)
 
 
@@ -114,28 +125,28 @@ def fly(env, policy, max_steps: int, seed: int, dt: float) -> dict[str, float]:
 
 
 def checkpoint_policies(
-    name: str, run: str, cfg_of: callable, seed: int, margin: float
+    name: str, run: str, cfg_of: callable, seed: int, margin: float, rho: float
 ) -> tuple[object, dict[str, TensorDictModuleBase]]:
     """The eval env of a checkpoint's config in the protocol's world, and its actor alone
-    and behind the analytic layer (its own safety layer is the same but for the margin)."""
+    and behind the analytic layer (its own safety layer but for the margin and rho)."""
     state = load_checkpoint(run)
     cfg = cfg_of(OmegaConf.create(state["config"]))
     experiment = Experiment(cfg, training=False, eval_seed=seed)
     experiment.load_policy(state)
     env, actor = experiment.eval_env, experiment.algorithm.actor
-    layer = analytic_layer(cfg, env, margin)
+    layer = analytic_layer(cfg, env, margin, rho)
     return env, {name: actor, f"{name} + layer": TensorDictSequential(actor, layer)}
 
 
 def scripted_policies(
-    cfg: DictConfig, env, scenario: str, margin: float
+    cfg: DictConfig, env, scenario: str, margin: float, rho: float
 ) -> dict[str, TensorDictModuleBase]:
     """The scripted controller alone and behind the layer, and ORCA on 2-D worlds."""
     controller = scripted_controller(scenario, cfg.env, "agents")
     policies = {
         NOMINAL[scenario]: controller,
         f"{NOMINAL[scenario]} + layer": TensorDictSequential(
-            controller, analytic_layer(cfg, env, margin)
+            controller, analytic_layer(cfg, env, margin, rho)
         ),
     }
     if scenario == "swarm":
@@ -163,7 +174,9 @@ def run(args: argparse.Namespace) -> dict:
                 cfg = cfg_of(base)
                 experiment = Experiment(cfg, training=False, eval_seed=seed)
                 env, dt = experiment.eval_env, float(cfg.env.get("dt", 0.1))
-                policies = scripted_policies(cfg, env, args.scenario, args.layer_margin)
+                policies = scripted_policies(
+                    cfg, env, args.scenario, args.layer_margin, args.layer_rho
+                )
                 for method, policy in policies.items():
                     cell.setdefault(method, []).append(
                         fly(env, policy, cfg.env.max_steps, seed, dt)
@@ -172,7 +185,7 @@ def run(args: argparse.Namespace) -> dict:
                     run_dirs = runs.split(",")
                     run_dir = run_dirs[seed % len(run_dirs)]  # seed s flies training seed s
                     ckpt_env, trained = checkpoint_policies(
-                        name, run_dir, cfg_of, seed, args.layer_margin
+                        name, run_dir, cfg_of, seed, args.layer_margin, args.layer_rho
                     )
                     for method, policy in trained.items():
                         cell.setdefault(method, []).append(
@@ -214,7 +227,7 @@ def report(results: dict, args: argparse.Namespace) -> None:
             ])  # fmt: skip
     print(
         f"\n{args.scenario}, GCBF+'s protocol, {args.seeds} seeds, layer margin "
-        f"{args.layer_margin:g}\n"
+        f"{args.layer_margin:g}, rho {args.layer_rho:g}\n"
     )
     print(markdown_table(header, rows))
     if args.out:
@@ -269,9 +282,21 @@ def main() -> None:
     )
     parser.add_argument("--out", default=None, help="directory for the JSON and the plot")
     parser.add_argument(
-        "--layer-margin", type=float, default=0.05, help="the layer's safety.margin in every row"
+        "--layer-margin",
+        type=float,
+        default=None,
+        help="the layer's safety.margin in every row (swarm: 0.01, uav: 0.05)",
+    )
+    parser.add_argument(
+        "--layer-rho",
+        type=float,
+        default=None,
+        help="the layer's safety.rho in every row (swarm: 1e4, uav: 100)",
     )
     args = parser.parse_args()
+    for option, value in LAYER[args.scenario].items():
+        if getattr(args, f"layer_{option}") is None:
+            setattr(args, f"layer_{option}", value)
     torch.set_num_threads(1)
     start = time.perf_counter()
     report(run(args), args)

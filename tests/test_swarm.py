@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from app_config import TINY_RUN, compose_config
 from torchrl.envs.utils import check_env_specs
 
@@ -13,6 +14,7 @@ from torchrl_safe_marl import evaluate
 from torchrl_safe_marl.envs import ParticleEnv
 from torchrl_safe_marl.envs.scenarios import make_scenario
 from torchrl_safe_marl.envs.scenarios.swarm import arena_side
+from torchrl_safe_marl.safety.projection import qp_projection
 from torchrl_safe_marl.train import train
 
 
@@ -116,3 +118,50 @@ def test_a_swarm_checkpoint_trained_at_8_agents_is_evaluated_at_128(tmp_path: Pa
     for policy in ("checkpoint", "scripted"):  # trees find the neighbours of 128 agents
         assert {"safety_rate", "reach_rate", "success_rate"} <= set(results[policy])
         assert all(np.isfinite(value) for value in results[policy].values())
+
+
+def _pair_in_near_contact(margin: float):
+    """Two swarm agents whose pair constraint sits at its tightened threshold ``−margin``,
+    agent 0 drifting away from agent 1 (so the closest point of their coasting path is
+    its start, ``σ = d``: the smallest jacobian a swarm constraint has), and agent 0's
+    proposal pushing at full force towards agent 1."""
+    scenario, world = _reset(2, num_envs=1, num_agent_neighbors=1)
+    gap, drift = 0.1 + margin, -0.01  # the next positions' distance: c = 0.1 − gap = −margin
+    world.pos[0, :2] = [[0.0, 0.0], [gap + drift * world.dt, 0.0]]
+    world.vel[0, :2] = [[drift, 0.0], [0.0, 0.0]]
+    world.state_changed()
+    constraints = scenario.constraints(world)
+    value = torch.as_tensor(constraints.value[0, :1, :1], dtype=torch.float64)  # [1, 1]
+    jacobian = torch.as_tensor(constraints.jacobian[0, :1, :1], dtype=torch.float64)  # [1, 1, 2]
+    return value, jacobian, torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+
+
+def test_the_swarm_experiments_slack_penalty_is_exact_at_the_swarms_jacobian_scale() -> None:
+    """The soft layer equals the hard one only while ρ exceeds the hard multipliers
+    (an exact penalty); a swarm constraint in near contact moves by only
+    ``d·dt²·accel/(m·d)`` = 0.0018 per unit of action, so a full correction needs
+    λ ≈ 555: at the default ρ = 100 the layer corrected 0.18 of the action and let a
+    dense crowd graze (docs/results.md, "Swarms of 1,024")."""
+    cfg = compose_config(["+experiment=swarm_scaling"])
+    margin, rho = cfg.safety.margin, cfg.safety.rho
+    value, jacobian, proposal = _pair_in_near_contact(margin)
+    assert value.item() == pytest.approx(-margin, abs=1e-9)
+    assert jacobian.norm().item() == pytest.approx(0.03**2 * 2.0, rel=1e-6)  # σ = d, m = 1
+
+    def project(**options) -> torch.Tensor:
+        return qp_projection(proposal, value, jacobian, -margin, **options).action
+
+    hard = project(soft=False)
+    assert (value + (jacobian * hard[:, None]).sum(-1)).item() <= -margin + 1e-9
+    torch.testing.assert_close(project(soft=True, rho=rho), hard, atol=1e-6, rtol=0)
+    lazy = project(soft=True, rho=100.0)  # conf/safety/layer.yaml's default
+    assert (lazy - proposal).norm().item() == pytest.approx(
+        100.0 * jacobian.norm().item(), rel=1e-3
+    )
+
+
+def test_the_deployment_table_flies_the_layer_the_swarm_experiment_trains_with() -> None:
+    from benchmarks.swarm_scaling import LAYER
+
+    cfg = compose_config(["+experiment=swarm_scaling"])
+    assert LAYER["swarm"] == {"margin": cfg.safety.margin, "rho": cfg.safety.rho}

@@ -9,7 +9,14 @@ defaults:
 critic:
   k: 3
 safety:
-  margin: 0.05               # the deployment table's margin (benchmarks/swarm_scaling.py --layer-margin)
+  # the deployment table's layer (benchmarks/swarm_scaling.py --layer-margin, --layer-rho).
+  # rho must exceed the multipliers of the hard projection (an exact penalty): a swarm
+  # constraint moves by |g| = sigma*dt^2*accel/(m*damping), 0.0018 to 0.018 per unit of
+  # action, so a full correction needs lambda ~ |a - a~|/|g| up to ~1,600. At the
+  # default rho = 100 the layer gave up on corrections above rho*|g| (0.18 of the action
+  # for a pair in near contact) and dense crowds grazed (97-99 % safe at density 8).
+  rho: 10000.0
+  margin: 0.01               # buffer against the linearization and the partner's own move
 algo:
   residual: true
   policy_reg_coef: 0.1       # holds the correction near zero: at 1e-3 short runs drift off the goals
