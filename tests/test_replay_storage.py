@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from app_config import CONF, compose_config
+from tensordict import TensorDict
 from test_train_app import TINY
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 
@@ -141,6 +142,15 @@ def test_failed_allocation_is_the_same_one_line_config_error(storage, error, mon
     assert raised.value.__cause__ is error
 
 
+def test_error_once_the_storage_is_allocated_is_not_reported_as_its_allocation():
+    storage = replay.build_storage(10, "memory")
+    storage.set(range(2), TensorDict({"x": torch.zeros(2, 3)}, batch_size=[2]))
+    assert storage.initialized
+    allocated = replay.reporting_failed_allocation(storage, 12 + 8)
+    with pytest.raises(RuntimeError, match="not an allocation"), allocated:
+        raise RuntimeError("not an allocation")
+
+
 def test_unknown_buffer_storage_fails_naming_the_key_and_the_choices(tmp_path):
     with pytest.raises(
         ConfigError,
@@ -169,7 +179,7 @@ def test_memmap_buffer_trains_with_its_files_in_the_scratch_dir(monkeypatch, tmp
     stats = train(compose_config([*TINY, "buffer.storage=memmap"], tmp_path))
     assert torch.isfinite(torch.tensor(stats["episode_reward"]))
     (buffer,) = buffers
-    assert isinstance(buffer.storage, replay.MemmapStorage)
+    assert isinstance(buffer.storage, LazyMemmapStorage)
     assert len(buffer) == 400  # every collected frame
     scratch_dir = tmp_path / "buffer"
     files = {Path(t.filename) for t in buffer.storage._storage.values(True, True)}

@@ -48,7 +48,7 @@ from torchrl.record.loggers import Logger
 from torchrl_safe_marl.algorithms import ALGORITHMS, Algorithm
 from torchrl_safe_marl.envs.groups import base_env, groups_of
 from torchrl_safe_marl.safety.pretrain import FitReport
-from torchrl_safe_marl.training import builders
+from torchrl_safe_marl.training import builders, replay
 from torchrl_safe_marl.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -146,12 +146,14 @@ class Experiment:
             self.env = builders.build_env(cfg, seed=cfg.seed) if training else self.eval_env
         algorithm_class = ALGORITHMS[cfg.algo.name]
         self.buffer: TensorDictReplayBuffer | None = None
+        self._frame_bytes = 0  # bytes of a stored frame, named if allocating the buffer fails
         if resume is not None and cfg.buffer.get("storage") == "memmap":
             clear_stale_memmap(Path(cfg.buffer.scratch_dir))
         if training and not algorithm_class.on_policy:
             # sized before anything else is built: a buffer.size that cannot fit fails here
             keys = algorithm_class.replay_keys(groups_of(self.env))
             self.buffer = builders.build_replay_buffer(cfg, self.env, keys)
+            self._frame_bytes = replay.frame_bytes(self.env, keys)
         self.fit: FitReport | None = None
         safety = None
         if cfg.safety.enabled and len(groups_of(self.env)) > 1:
@@ -232,7 +234,9 @@ class Experiment:
             self.counters["cost"] += cost.sum().item()
         data = algorithm.process_batch(batch)
         if self.buffer is not None:
-            self.buffer.extend(data)
+            # the first extend allocates the storage: a failure there is one line
+            with replay.reporting_failed_allocation(self.buffer.storage, self._frame_bytes):
+                self.buffer.extend(data)
         algorithm.after_collection(batch)
         stats: dict[str, float] = {}
         if self.ready_to_update():
@@ -272,8 +276,9 @@ class Experiment:
         run: dict[str, Any] = {"rng": rng_state()}
         if self._collector is not None and self.cfg.collector.kind == "sync":
             envs["train"] = base_env(self.env).simulator.get_state()
-            # TorchRL's current step: the collector's state_dict leaves it out (its
-            # load_state_dict starts a fresh trajectory), so only the private carrier has it
+            # The collector's current step lives in its private carrier: TorchRL's collector
+            # state_dict leaves the carrier out (load_state_dict starts a fresh trajectory) and
+            # no public attribute gives it (the review of pytorch/rl#4230 notes it is not saved)
             carrier = getattr(self._collector, "_carrier", None)
             if carrier is not None:
                 run["carrier"] = carrier.to_dict()
@@ -334,7 +339,8 @@ class Experiment:
             # a first write allocates the storage where buffer.storage says (a failure: one
             # line); load_state_dict alone would allocate a plain TensorDict of the saved
             # tensors instead. The frame written is overwritten by the load.
-            storage.set(0, frames[0], set_cursor=False)
+            with replay.reporting_failed_allocation(storage, self._frame_bytes):
+                storage.set(0, frames[0], set_cursor=False)
         self.buffer.load_state_dict(saved)
 
     def _restore_run(self, run: dict[str, Any]) -> None:
@@ -344,7 +350,9 @@ class Experiment:
             base_env(self.eval_env).simulator.set_state(envs["eval"])
         if "train" in envs and self.cfg.collector.kind == "sync":
             base_env(self.env).simulator.set_state(envs["train"])
-            carrier = getattr(self._collector, "_carrier", None)  # see state_dict
+            # private: TorchRL's collector state_dict leaves the carrier (the step a resumed
+            # run continues from) out and has no public accessor for it (see state_dict)
+            carrier = getattr(self._collector, "_carrier", None)
             if carrier is not None and "carrier" in run:
                 saved = TensorDict(
                     run["carrier"], batch_size=carrier.batch_size, device=carrier.device

@@ -6,7 +6,9 @@ A stored frame holds the entries the algorithm's
 :class:`~torchrl.data.TensorDictReplayBuffer` writes beside each frame. Its size in
 bytes follows from the env's specs (:func:`frame_bytes`), so that a ``buffer.size``
 the machine cannot hold fails in one line naming it (:func:`check_storage_size`)
-before anything runs, rather than with a stack trace at the first ``extend``.
+before anything runs, rather than with a stack trace at the first ``extend``; an
+allocation that fails all the same fails in one line too, where the storage is first
+written (:func:`reporting_failed_allocation`).
 
 ``buffer.storage`` picks where the frames live: ``memory`` (TorchRL's
 :class:`~torchrl.data.LazyTensorStorage`, in RAM or on the run's ``device``) or
@@ -19,11 +21,11 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 from torchrl.envs import EnvBase
@@ -34,13 +36,12 @@ from torchrl_safe_marl.schema import STORAGES
 __all__ = [
     "STORAGES",
     "USABLE_FRACTION",
-    "MemmapStorage",
-    "MemoryStorage",
     "available_memory",
     "build_storage",
     "check_storage_size",
     "frame_bytes",
     "free_disk",
+    "reporting_failed_allocation",
 ]
 
 # The share of the available memory (or free disk) the replay storage may take: the
@@ -189,45 +190,50 @@ def check_storage_size(
     )
 
 
-class _ReportsFailedAllocation:
-    """Turns a failed allocation of the storage (at the first ``extend``) into a :class:`ConfigError`."""
-
-    storage_name: str
-
-    def _init(self, data: TensorDictBase) -> None:
-        try:
-            super()._init(data)
-        except (RuntimeError, MemoryError, OSError) as error:
-            bytes_per_frame = data.bytes()
-            reason = " ".join(str(error).split()) or type(error).__name__
-            raise ConfigError(
-                f"buffer.size={self.max_size}: allocating the replay storage "
-                f"(buffer.storage={self.storage_name}, "
-                f"{_gb(self.max_size * bytes_per_frame)} at {bytes_per_frame:,} bytes "
-                f"per stored frame) failed: {reason[:300]}; lower buffer.size"
-                + (" or set buffer.storage=memmap" if self.storage_name == "memory" else "")
-            ) from error
+def _storage_name(storage: LazyTensorStorage) -> str:
+    """``buffer.storage`` of a storage built by :func:`build_storage`."""
+    return "memmap" if isinstance(storage, LazyMemmapStorage) else "memory"
 
 
-class MemoryStorage(_ReportsFailedAllocation, LazyTensorStorage):
-    """TorchRL's :class:`~torchrl.data.LazyTensorStorage` (``buffer.storage=memory``).
+@contextmanager
+def reporting_failed_allocation(storage: LazyTensorStorage, bytes_per_frame: int) -> Iterator[None]:
+    """Turn a failed allocation of ``storage``, at its first write, into a :class:`ConfigError`.
 
-    Allocated at the first ``extend``; an allocation that fails there raises a
-    :class:`ConfigError` naming ``buffer.size``.
+    TorchRL allocates a lazy storage at its first write (a buffer's ``extend``, or a
+    storage's ``set``). While ``storage`` is not yet :attr:`initialized`, a
+    ``RuntimeError``, ``MemoryError`` or ``OSError`` raised in the block becomes one
+    line naming ``buffer.size``, ``buffer.storage`` and the bytes it would take;
+    once the storage is allocated, the block runs as it is.
+
+    Args:
+        storage (LazyTensorStorage): from :func:`build_storage`.
+        bytes_per_frame (int): from :func:`frame_bytes`.
+
+    Examples:
+        >>> storage = build_storage(1000, "memory")
+        >>> with reporting_failed_allocation(storage, 500):  # doctest: +ELLIPSIS
+        ...     raise MemoryError()
+        Traceback (most recent call last):
+        ...
+        torchrl_safe_marl.errors.ConfigError: buffer.size=1000: allocating the replay storage ...
     """
-
-    storage_name = "memory"
-
-
-class MemmapStorage(_ReportsFailedAllocation, LazyMemmapStorage):
-    """TorchRL's :class:`~torchrl.data.LazyMemmapStorage` (``buffer.storage=memmap``).
-
-    Its files are created in ``scratch_dir`` at the first ``extend`` and removed with
-    the storage (the replay buffer is not part of a checkpoint); an allocation that
-    fails raises a :class:`ConfigError` naming ``buffer.size``.
-    """
-
-    storage_name = "memmap"
+    if storage.initialized:
+        yield
+        return
+    try:
+        yield
+    except (RuntimeError, MemoryError, OSError) as error:
+        if storage.initialized:  # allocated: the error is not the allocation's
+            raise
+        name = _storage_name(storage)
+        reason = " ".join(str(error).split()) or type(error).__name__
+        raise ConfigError(
+            f"buffer.size={storage.max_size}: allocating the replay storage "
+            f"(buffer.storage={name}, "
+            f"{_gb(storage.max_size * bytes_per_frame)} at {bytes_per_frame:,} bytes "
+            f"per stored frame) failed: {reason[:300]}; lower buffer.size"
+            + (" or set buffer.storage=memmap" if name == "memory" else "")
+        ) from error
 
 
 def build_storage(
@@ -259,7 +265,7 @@ def build_storage(
     Examples:
         >>> storage = build_storage(1000, "memory", bytes_per_frame=500)
         >>> type(storage).__name__, storage.max_size
-        ('MemoryStorage', 1000)
+        ('LazyTensorStorage', 1000)
     """
     if storage not in STORAGES:
         raise ConfigError(f"buffer.storage={storage!r} is unknown; known: {list(STORAGES)}")
@@ -275,5 +281,6 @@ def build_storage(
     if bytes_per_frame is not None:
         check_storage_size(size, bytes_per_frame, storage, device=device, scratch_dir=scratch_dir)
     if storage == "memory":
-        return MemoryStorage(size, device=device)
-    return MemmapStorage(size, scratch_dir=scratch_dir, auto_cleanup=True)
+        return LazyTensorStorage(size, device=device)
+    # its files in scratch_dir are removed with the storage
+    return LazyMemmapStorage(size, scratch_dir=scratch_dir, auto_cleanup=True)
