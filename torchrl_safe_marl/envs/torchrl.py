@@ -278,6 +278,7 @@ class ParticleEnv(EnvBase):
         return self._build(self._observe(), reward, terminated, truncated)
 
     def _step_proc_data(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # EnvBase's private post-step hook: TorchRL has no public way to skip its checks.
         # EnvBase reshapes each reward to its spec and fills in missing done keys here;
         # _build gives every reward and done key its spec's shape, so that is only
         # needed for the type checks.
@@ -308,9 +309,10 @@ class ParticleEnv(EnvBase):
         truncated: np.ndarray,
     ) -> TensorDict:
         # Every value is built with its spec's shape, dtype and device, so that the
-        # tensordicts skip their per-value checks (as TorchRL's GymLikeEnv). Each is a
-        # new tensor (collectors keep the tensordicts of earlier steps), made by one
-        # numpy conversion.
+        # tensordicts skip their per-value checks: TensorDict._new_unsafe, tensordict's
+        # unchecked constructor, as TorchRL's GymLikeEnv builds its steps (no public
+        # equivalent). Each is a new tensor (collectors keep the tensordicts of earlier
+        # steps), made by one numpy conversion.
         device = self.device
         convert = _to_cpu_tensor if device.type == "cpu" else functools.partial(_to_tensor, device)
         root_flags = {

@@ -409,9 +409,11 @@ class AdaptiveParamNoise(ExplorationHooks, TensorDictModuleBase):
             while path and owner is not None:
                 name = path.pop(0)
                 if isinstance(owner, MultiAgentNetBase) and name == "params":
-                    owner = owner._empty_net  # MultiAgentMLP keeps the layers' weights in `params`
+                    # MultiAgentMLP keeps the layers' weights in `params` and the layers
+                    # themselves, weightless, in `_empty_net`: TorchRL has no public name for it
+                    owner = owner._empty_net
                 else:
-                    owner = owner._modules.get(name)
+                    owner = dict(owner.named_children()).get(name)
             if not isinstance(owner, _NORM_LAYERS):
                 keys.append(key)
         return keys

@@ -208,6 +208,11 @@ class MADDPGLoss(LossModule):
     target_actor_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
+    # The underscored LossModule members used below (_make_meta_params, _clear_weakrefs,
+    # _maybe_get_priority_weight, _reduce_loss, _prepare_value_estimator_kwargs,
+    # _value_estimator, _tensor_keys, _forward_value_estimator_keys) are the base class's
+    # interface to its subclasses, called the same way by TorchRL's own DDPGLoss
+    # (torchrl/objectives/ddpg.py); TorchRL has no public equivalent for a new loss.
     def __init__(
         self,
         actor_network: TensorDictModuleBase,

@@ -166,6 +166,7 @@ class MADDPGLagrangianLoss(LossModule):
                     )
                 term = term + loss.policy_reg_coef * preactivation.pow(2).mean(-1)
             term = loss._reduce(term, tensordict)
+            # LossModule's subclass hook, as MADDPGLoss's own actor loss calls it
             loss._clear_weakrefs(
                 tensordict,
                 term,

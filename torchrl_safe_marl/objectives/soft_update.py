@@ -26,6 +26,8 @@ class FusedSoftUpdate(SoftUpdate):
         >>> updater.step()
     """
 
+    # SoftUpdate._step is the per-parameter update TorchRL's SoftUpdate and HardUpdate
+    # each define for TargetNetUpdater.step to call: the override point, not private state.
     @torch.no_grad()
     def _step(
         self, p_source: torch.Tensor | TensorDictBase, p_target: torch.Tensor | TensorDictBase
@@ -37,6 +39,8 @@ class FusedSoftUpdate(SoftUpdate):
         sources = [p_source.get(key).detach() for key in keys]
         targets = [p_target.get(key) for key in keys]
         floating = [i for i, target in enumerate(targets) if target.is_floating_point()]
+        # torch's fused multi-tensor lerp (what torch.optim's foreach paths use): one
+        # kernel for all parameters; torch exposes it only under this name
         torch._foreach_lerp_(
             [targets[i] for i in floating], [sources[i] for i in floating], 1.0 - self.eps
         )
