@@ -225,14 +225,16 @@ def report(results: dict, args: argparse.Namespace) -> None:
                 100 * mean(values, "success_rate"), mean(values, "time_to_goal"),
                 mean(values, "seconds"),
             ])  # fmt: skip
-    print(
-        f"\n{args.scenario}, GCBF+'s protocol, {args.seeds} seeds, layer margin "
-        f"{args.layer_margin:g}, rho {args.layer_rho:g}\n"
+    title = (
+        f"{args.scenario}, GCBF+'s protocol, {args.seeds} seeds, layer margin "
+        f"{args.layer_margin:g}, rho {args.layer_rho:g}"
     )
-    print(markdown_table(header, rows))
+    table = markdown_table(header, rows)
+    print(f"\n{title}\n\n{table}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
+        (out / "table.md").write_text(f"{title}\n\n{table}\n")
         (out / f"{args.scenario}_scaling.json").write_text(json.dumps(results, indent=1))
         plot(results, out, args.scenario)
 
@@ -280,7 +282,7 @@ def main() -> None:
     parser.add_argument(
         "--checkpoints", nargs="*", default=[], help="NAME=RUN[,RUN...]: trained runs, one per seed"
     )
-    parser.add_argument("--out", default=None, help="directory for the JSON and the plot")
+    parser.add_argument("--out", default=None, help="directory for the JSON, table.md and the plot")
     parser.add_argument(
         "--layer-margin",
         type=float,
