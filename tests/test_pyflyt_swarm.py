@@ -33,8 +33,8 @@ def two_drones(**kwargs) -> QuadXSwarmEnv:
     return QuadXSwarmEnv(n_agents=2, **{"max_duration_seconds": 3.0, **kwargs})
 
 
-def safe(env, margin: float = 0.1) -> TransformedEnv:
-    layer = SafetyLayer(AnalyticConstraintModel(), solver="qp", margin=margin)
+def safe(env, margin: float = 0.1, solver: str = "qp") -> TransformedEnv:
+    layer = SafetyLayer(AnalyticConstraintModel(), solver=solver, margin=margin)
     return TransformedEnv(env, SafetyTransform(layer))
 
 
@@ -127,6 +127,21 @@ def test_jacobian_r2_of_the_one_step_change_is_reported() -> None:
     assert np.isfinite(r2)
 
 
+def test_default_lag_is_pyflyts_stopping_distance_over_its_speed() -> None:
+    # the braking path of a drone commanded to hover ends lag · v ahead (b(∞) = τ)
+    env = two_drones(max_duration_seconds=10.0)
+    env.reset(seed=0, options={"start": [[0.0, 0.0], [0.0, 4.0]], "goal": APART["goal"]})
+    hover = {"agent_1": np.zeros(2)}
+    for _ in range(20):  # two seconds at the full command: at speed
+        env.step({"agent_0": np.array([1.0, 0.0]), **hover})
+    speed, start = env.velocity[0, 0], env.position[0, 0]
+    for _ in range(30):  # three seconds commanded to hover: stopped
+        env.step({"agent_0": np.zeros(2), **hover})
+    assert abs(env.velocity[0, 0]) < 0.1 * speed
+    assert (env.position[0, 0] - start) / speed == pytest.approx(env.lag, rel=0.15)
+    env.close()
+
+
 def test_passes_pettingzoo_parallel_api_test() -> None:
     parallel_api_test(two_drones(), num_cycles=40)
 
@@ -155,9 +170,40 @@ def head_on_env():
     return env
 
 
-def test_head_on_swap_collides_alone_and_not_behind_the_layer() -> None:
+def test_head_on_swap_collides_alone() -> None:
     assert lost_in_head_on_swap(head_on_env()) == 2
-    assert lost_in_head_on_swap(safe(head_on_env())) == 0
+
+
+@pytest.mark.parametrize("solver", ["qp", "joint"])
+def test_head_on_swap_does_not_collide_behind_the_layer(solver) -> None:
+    # joint: the pair's correction shared, from the env's constraint_partner
+    assert lost_in_head_on_swap(safe(head_on_env(), solver=solver)) == 0
+
+
+def test_lost_drones_have_no_constraint_partner_and_the_joint_layer_projects() -> None:
+    env = quadx_swarm_env(n_agents=3, n_constraints=2, max_duration_seconds=6.0)
+    base = env.base_env._env
+    reset = base.reset
+    # drones 0 and 1 head-on, drone 2 hovering aside
+    start = [*HEAD_ON["start"], [0.0, 3.0]]
+    goal = [*HEAD_ON["goal"], [0.0, 3.0]]
+    base.reset = lambda seed=None, options=None: reset(
+        seed=seed, options={"start": start, "goal": goal}
+    )
+    for seed in range(5):  # the motor noise may let them pass: the first seed they meet
+        env.set_seed(seed)
+        td = env.reset()
+        for _ in range(40):  # no layer
+            td = env.step(FlyToTarget()(td))["next"]
+            if not td["agents", "mask"].all():
+                break
+        if not td["agents", "mask"].all():
+            break
+    assert td["agents", "mask"].tolist() == [False, False, True]
+    assert (td["agents", "constraint_partner"] == -1).all()  # lost, or against the lost
+    layer = SafetyLayer(AnalyticConstraintModel(), solver="joint", margin=0.1)
+    assert layer(FlyToTarget()(td))["agents", "action"].shape == (3, 2)
+    env.close()
 
 
 def test_collector_collects_from_the_safe_env() -> None:

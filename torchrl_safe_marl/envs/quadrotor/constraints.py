@@ -73,6 +73,7 @@ def pair_constraints(
         max_speed: the velocity command of a unit action (m/s).
         horizon: the look-ahead (s).
         lag: the velocity loop's time constant ``τ`` (s), 0 for an instant response.
+        step: one agent step ``dt`` (s), the time the command acts before the next.
         steps: points of the look-ahead the distance is taken at.
 
     Returns:
@@ -80,9 +81,9 @@ def pair_constraints(
 
     Examples:
         >>> position = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
-        >>> out = pair_constraints(position, np.zeros((2, 3)), 1, 0.25, 1.0, 0.5, 0.0)
+        >>> out = pair_constraints(position, np.zeros((2, 3)), 1, 0.25, 1.0, 0.5, 0.0, 0.1)
         >>> out.value[:, 0], out.jacobian[0, 0], out.partner[:, 0]
-        (array([-0.75, -0.75]), array([ 0.5, -0. ]), array([1, 0]))
+        (array([-0.75, -0.75]), array([ 0.1, -0. ]), array([1, 0]))
     """
     n_drones = len(position)
     times = horizon * np.arange(1, steps + 1) / steps  # [T]

@@ -78,7 +78,9 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             9 cm wide.
         horizon: the constraints' look-ahead (s), :mod:`.constraints`.
         lag: the time constant of PyFlyt's velocity response the constraints assume (s);
-            0 with ``horizon`` one agent step gives the literal first-order model.
+            the default is the QuadX's stopping distance over its speed (a drone
+            commanded to hover stops ``lag · v`` ahead); 0 with ``horizon`` one agent
+            step gives the literal first-order model.
         max_speed: the velocity command of a unit action (m/s).
         altitude: the flight altitude (m).
         altitude_gain: the altitude hold's gain (1/s).
@@ -109,8 +111,8 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         radius: float = 2.0,
         n_constraints: int | None = None,
         clearance: float = 0.25,
-        horizon: float = 1.5,
-        lag: float = 0.5,
+        horizon: float = 2.0,
+        lag: float = 0.65,
         max_speed: float = 1.0,
         altitude: float = 1.0,
         altitude_gain: float = 1.0,

@@ -14,6 +14,9 @@ stay under ``(group, "info")``.
 A lost drone leaves the PettingZoo episode, so the wrapper runs with ``use_mask=True``
 (``(group, "mask")`` marks the drones still flying; a lost drone's entries are zero)
 and ``done_on_any=False`` (the episode ends when every drone is lost or truncated).
+A constraint of a lost drone, and one against a lost drone, has no partner
+(``constraint_partner`` −1, as an obstacle's): a lost drone takes no share of a pair's
+correction.
 """
 
 from __future__ import annotations
@@ -60,6 +63,14 @@ class InfoToGroupKeys(Transform):
             elif name in _PER_AGENT_SCALARS:
                 value = value.unsqueeze(-1)
             tensordict.set((self.group, name), value)
+        mask = tensordict.get((self.group, "mask"), None)  # [*, N], the drones still flying
+        if mask is not None:
+            partner = tensordict.get((self.group, "constraint_partner"))  # [*, N, K]
+            n_agents = mask.shape[-1]
+            flying = mask.unsqueeze(-2).expand(*mask.shape[:-1], n_agents, n_agents)
+            partner_flying = torch.gather(flying, -1, partner.clamp_min(0))  # [*, N, K]
+            both = mask.unsqueeze(-1) & partner_flying & (partner >= 0)
+            tensordict.set((self.group, "constraint_partner"), torch.where(both, partner, -1))
         cost = tensordict.get((self.group, "cost"))  # [*, N, 1]
         tensordict.set("cost", cost.sum(-2))  # [*, 1]
         return tensordict
