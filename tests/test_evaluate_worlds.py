@@ -43,6 +43,15 @@ def test_a_policy_with_local_observations_is_evaluated_with_more_agents(local_ru
     assert results["checkpoint"]["episode_reward"] != trained["checkpoint"]["episode_reward"]
 
 
+def test_one_episode_reports_no_spread_rather_than_nan(local_run: Path):
+    results = evaluate.main([f"checkpoint={local_run}", "episodes=1", "plots=0"])
+    for policy, values in results.items():
+        assert "episode_reward_std" not in values, policy
+        assert all(value == value for value in values.values()), (policy, values)
+    spread = evaluate.main([f"checkpoint={local_run}", "episodes=2", "plots=0"])
+    assert spread["checkpoint"]["episode_reward_std"] >= 0
+
+
 def test_a_world_the_networks_cannot_read_is_one_line_naming_the_override(tmp_path: Path):
     train(compose_config(TINY, tmp_path))  # the full observation: its size grows with N
     with pytest.raises(SystemExit, match=r"do not fit the world of \{'env': \{'n_agents': 5\}\}"):

@@ -267,11 +267,9 @@ def evaluate_policies(
         env.set_seed(seed)
         rollouts[name] = evaluation_rollout(env, candidate, max_steps)
         summaries = first_episodes(rollouts[name], groups)
-        results[name] = {
-            **mean_of(summaries),
-            "episode_reward_std": summaries["episode_reward"].std().item(),
-            **safety_stats(rollouts[name], groups),
-        }
+        rewards = summaries["episode_reward"]
+        spread = {"episode_reward_std": rewards.std().item()} if rewards.numel() > 1 else {}
+        results[name] = {**mean_of(summaries), **spread, **safety_stats(rollouts[name], groups)}
     return results, rollouts
 
 

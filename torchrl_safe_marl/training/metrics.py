@@ -180,5 +180,6 @@ def evaluate(
     rollout = evaluation_rollout(env, policy, max_steps)
     summaries = first_episodes(rollout, group, teams)
     stats = {**mean_of(summaries), **safety_stats(rollout, group)}
-    stats["episode_reward_std"] = summaries["episode_reward"].std().item()
+    if summaries["episode_reward"].numel() > 1:  # no spread of a single episode
+        stats["episode_reward_std"] = summaries["episode_reward"].std().item()
     return stats
