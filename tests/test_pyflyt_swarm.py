@@ -254,3 +254,29 @@ def test_missing_pyflyt_fails_in_one_line_naming_the_extra(monkeypatch) -> None:
     monkeypatch.delitem(sys.modules, "torchrl_safe_marl.envs.quadrotor.swarm")
     with warnings.catch_warnings(), pytest.raises(ImportError, match=r"\[pyflyt\]"):
         importlib.import_module("torchrl_safe_marl.envs.quadrotor.swarm")
+
+
+def test_benchmark_flies_an_episode_and_merges_its_rows_by_setting() -> None:
+    from benchmarks import quadrotor_safety
+
+    env = quadrotor_safety.behind_layer(
+        quadrotor_safety.swarm(2, "swap", 3.0), AnalyticConstraintModel()
+    )
+    env.set_seed(0)
+    episode = quadrotor_safety.fly_episode(env, FlyToTarget(), 0.1)
+    env.close()
+    assert episode["lost"] == 0 and 0.0 <= episode["reached"] <= 1.0 and episode["steps"] <= 30
+    old = [
+        {"n_agents": 8, "targets": "swap", "method": "learned", "lost_total": 0},
+        {"n_agents": 8, "targets": "swap", "method": "alone", "lost_total": 5},
+    ]
+    new = [
+        {"n_agents": 8, "targets": "swap", "method": "alone", "lost_total": 9},
+        {"n_agents": 4, "targets": "swap", "method": "alone", "lost_total": 1},
+    ]
+    rows = quadrotor_safety.merged(old, new)
+    assert [(row["n_agents"], row["method"], row["lost_total"]) for row in rows] == [
+        (4, "alone", 1),
+        (8, "alone", 9),
+        (8, "learned", 0),
+    ]
