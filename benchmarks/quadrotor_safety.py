@@ -101,9 +101,12 @@ def swarm(n_agents: int, targets: str, duration: float, seed: int | None = None)
     )
 
 
-def behind_layer(env: EnvBase, model: TensorDictModuleBase) -> TransformedEnv:
-    """``env`` behind the safety layer of :data:`LAYER` with ``model``."""
-    return TransformedEnv(env, SafetyTransform(SafetyLayer(model, **LAYER)))
+def behind_layer(
+    env: EnvBase, model: TensorDictModuleBase, rho: float = LAYER["rho"]
+) -> TransformedEnv:
+    """``env`` behind the safety layer of :data:`LAYER` with ``model``, its slack
+    penalised by ``rho``."""
+    return TransformedEnv(env, SafetyTransform(SafetyLayer(model, **{**LAYER, "rho": rho})))
 
 
 # ---- fit --------------------------------------------------------------------------------
@@ -232,14 +235,14 @@ def fly(args: argparse.Namespace, out: Path) -> list[dict]:
                 start = time.perf_counter()
                 env = swarm(n_agents, targets, args.duration)
                 if method == "first-order":
-                    env = behind_layer(env, AnalyticConstraintModel())
+                    env = behind_layer(env, AnalyticConstraintModel(), args.layer_rho)
                 elif method == "learned":
                     path = Path(args.model) if args.model else model_path(out, n_agents)
                     if not path.exists():
                         raise SystemExit(
                             f"no learned model at {path}: run --part fit --fit-agents {n_agents}"
                         )
-                    env = behind_layer(env, LearnedConstraintModel.load(path))
+                    env = behind_layer(env, LearnedConstraintModel.load(path), args.layer_rho)
                 episodes = []
                 for seed in range(args.seeds):
                     env.set_seed(seed)
@@ -369,6 +372,9 @@ def main() -> None:
     parser.add_argument("--fit-episodes", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0, help="seed of the fit")
     parser.add_argument("--model", default=None, help="a constraint_model.pt for 'learned'")
+    parser.add_argument(
+        "--layer-rho", type=float, default=LAYER["rho"], help="the layer's slack penalty (fly)"
+    )
     parser.add_argument("--timing-agents", type=int, default=8)
     parser.add_argument("--timing-seconds", type=float, default=2.0)
     parser.add_argument("--timing-repeats", type=int, default=5)
