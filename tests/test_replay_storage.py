@@ -146,7 +146,7 @@ def test_error_once_the_storage_is_allocated_is_not_reported_as_its_allocation()
     storage = replay.build_storage(10, "memory")
     storage.set(range(2), TensorDict({"x": torch.zeros(2, 3)}, batch_size=[2]))
     assert storage.initialized
-    allocated = replay.reporting_failed_allocation(storage, 12 + 8)
+    allocated = replay.reporting_failed_allocation(storage, TensorDict({"x": torch.zeros(3)}))
     with pytest.raises(RuntimeError, match="not an allocation"), allocated:
         raise RuntimeError("not an allocation")
 

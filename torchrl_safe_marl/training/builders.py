@@ -273,8 +273,9 @@ def build_replay_buffer(
     does not fit in the available memory (or the scratch dir's free disk) raises a
     :class:`ConfigError` naming the largest one that does
     (:func:`~torchrl_safe_marl.training.replay.check_storage_size`); the storage
-    itself is allocated at the first ``extend``, where a failed allocation raises
-    one too.
+    itself is allocated at the first ``extend``, where
+    :func:`~torchrl_safe_marl.training.replay.reporting_failed_allocation` turns a
+    failed allocation into one too.
     """
     storage = cfg.buffer.get("storage", "memory")
     bytes_per_frame = None if env is None or keys is None else frame_bytes(env, keys)

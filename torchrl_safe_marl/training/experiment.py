@@ -146,14 +146,12 @@ class Experiment:
             self.env = builders.build_env(cfg, seed=cfg.seed) if training else self.eval_env
         algorithm_class = ALGORITHMS[cfg.algo.name]
         self.buffer: TensorDictReplayBuffer | None = None
-        self._frame_bytes = 0  # bytes of a stored frame, named if allocating the buffer fails
         if resume is not None and cfg.buffer.get("storage") == "memmap":
             clear_stale_memmap(Path(cfg.buffer.scratch_dir))
         if training and not algorithm_class.on_policy:
             # sized before anything else is built: a buffer.size that cannot fit fails here
             keys = algorithm_class.replay_keys(groups_of(self.env))
             self.buffer = builders.build_replay_buffer(cfg, self.env, keys)
-            self._frame_bytes = replay.frame_bytes(self.env, keys)
         self.fit: FitReport | None = None
         safety = None
         if cfg.safety.enabled and len(groups_of(self.env)) > 1:
@@ -235,7 +233,7 @@ class Experiment:
         data = algorithm.process_batch(batch)
         if self.buffer is not None:
             # the first extend allocates the storage: a failure there is one line
-            with replay.reporting_failed_allocation(self.buffer.storage, self._frame_bytes):
+            with replay.reporting_failed_allocation(self.buffer.storage, data):
                 self.buffer.extend(data)
         algorithm.after_collection(batch)
         stats: dict[str, float] = {}
@@ -339,7 +337,7 @@ class Experiment:
             # a first write allocates the storage where buffer.storage says (a failure: one
             # line); load_state_dict alone would allocate a plain TensorDict of the saved
             # tensors instead. The frame written is overwritten by the load.
-            with replay.reporting_failed_allocation(storage, self._frame_bytes):
+            with replay.reporting_failed_allocation(storage, frames[0]):
                 storage.set(0, frames[0], set_cursor=False)
         self.buffer.load_state_dict(saved)
 

@@ -26,6 +26,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage
 from torchrl.envs import EnvBase
@@ -196,36 +197,39 @@ def _storage_name(storage: LazyTensorStorage) -> str:
 
 
 @contextmanager
-def reporting_failed_allocation(storage: LazyTensorStorage, bytes_per_frame: int) -> Iterator[None]:
-    """Turn a failed allocation of ``storage``, at its first write, into a :class:`ConfigError`.
+def reporting_failed_allocation(
+    storage: LazyTensorStorage, frames: TensorDictBase
+) -> Iterator[None]:
+    """Turn a failed allocation of ``storage``, at its first write of ``frames``, into a
+    :class:`ConfigError`.
 
     TorchRL allocates a lazy storage at its first write (a buffer's ``extend``, or a
-    storage's ``set``). While ``storage`` is not yet :attr:`initialized`, a
-    ``RuntimeError``, ``MemoryError`` or ``OSError`` raised in the block becomes one
-    line naming ``buffer.size``, ``buffer.storage`` and the bytes it would take;
-    once the storage is allocated, the block runs as it is.
+    storage's ``set``). A ``RuntimeError``, ``MemoryError`` or ``OSError`` raised in
+    the block while ``storage`` is still not :attr:`initialized` becomes one line
+    naming ``buffer.size``, ``buffer.storage`` and the bytes it would take (those of a
+    frame of ``frames``); once the storage is allocated, errors pass as they are.
 
     Args:
         storage (LazyTensorStorage): from :func:`build_storage`.
-        bytes_per_frame (int): from :func:`frame_bytes`.
+        frames (TensorDictBase): what the block writes, one frame or a batch of them.
 
     Examples:
+        >>> from tensordict import TensorDict
         >>> storage = build_storage(1000, "memory")
-        >>> with reporting_failed_allocation(storage, 500):  # doctest: +ELLIPSIS
+        >>> frames = TensorDict({"x": torch.zeros(4, 5)}, batch_size=[4])
+        >>> with reporting_failed_allocation(storage, frames):  # doctest: +ELLIPSIS
         ...     raise MemoryError()
         Traceback (most recent call last):
         ...
         torchrl_safe_marl.errors.ConfigError: buffer.size=1000: allocating the replay storage ...
     """
-    if storage.initialized:
-        yield
-        return
     try:
         yield
     except (RuntimeError, MemoryError, OSError) as error:
         if storage.initialized:  # allocated: the error is not the allocation's
             raise
         name = _storage_name(storage)
+        bytes_per_frame = frames.bytes() // max(frames.numel(), 1)
         reason = " ".join(str(error).split()) or type(error).__name__
         raise ConfigError(
             f"buffer.size={storage.max_size}: allocating the replay storage "
