@@ -42,7 +42,7 @@ def test_reset_places_swap_drones_at_the_altitude_with_antipodal_targets() -> No
     env = QuadXSwarmEnv(n_agents=4, radius=2.0, n_constraints=3)
     observations, infos = env.reset(seed=0)
     assert env.agents == ["agent_0", "agent_1", "agent_2", "agent_3"]
-    assert observations["agent_0"].shape == (8 + 6 * 3,)
+    assert observations["agent_0"].shape == (12 + 6 * 3,)
     assert np.allclose(env.goal[:, :2], -env.start_pos[:, :2], atol=0.11)  # jitter ±0.05
     assert np.allclose(np.linalg.norm(env.goal[:, :2], axis=1), 2.0)
     assert np.allclose(env.position[:, 2], 1.0, atol=0.05)

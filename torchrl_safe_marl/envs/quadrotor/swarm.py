@@ -13,9 +13,12 @@ steps, and a drone touching anything (another drone, a fallen one, the floor) du
 any of them is lost: it is terminated (PettingZoo removes it from ``agents``) and
 disarmed, so it falls. The episode is truncated after ``max_duration_seconds``.
 
-Observation of agent ``i`` (float32, world frame, metres and m/s): its position (3),
-velocity (3), the horizontal offset to its target (2), then for each of its ``K``
-nearest drones, nearest first, their relative position (3) and velocity (3).
+Observation of agent ``i`` (float32, world frame, metres, m/s, radians): its position
+(3), velocity (3), attitude (roll, pitch: 2), its last action (2), the horizontal offset
+to its target (2), then for each of its ``K`` nearest drones, nearest first, their
+relative position (3) and velocity (3). The attitude and the last action are the state
+of the flight controller between command and motion (a QuadX answers a command about a
+second late): without them the next step's motion is not a function of the observation.
 
 Reward: the progress towards the target over the step (metres, horizontal), minus
 ``collision_penalty`` (10, seed 000's) when the drone is lost.
@@ -99,7 +102,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         >>> env = QuadXSwarmEnv(n_agents=2, max_duration_seconds=1.0)
         >>> observations, infos = env.reset(seed=0)
         >>> observations["agent_0"].shape, infos["agent_0"]["constraint_jacobian"].shape
-        ((14,), (1, 2))
+        ((18,), (1, 2))
     """
 
     metadata = {"render_modes": [], "name": "quadx_swarm", "is_parallelizable": True}
@@ -178,7 +181,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self._action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        size = 8 + 6 * self.n_constraints
+        size = 12 + 6 * self.n_constraints
         self._observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
         self._rng = np.random.default_rng(seed)
 
@@ -207,6 +210,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             self.begin_reset(int(self._rng.integers(2**31)))
         self.end_reset()
         self.lost = np.zeros(self.n_agents, dtype=bool)
+        self.last_action = np.zeros((self.n_agents, 2))
         self._read_state()
         self._distance = self._goal_distance()
         contacts = np.zeros(self.n_agents)
@@ -221,11 +225,13 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         if missing:
             raise ValueError(f"no action given for agent(s) {missing}")
         setpoints = np.zeros((self.n_agents, 4))  # vx, vy, yaw rate, vz
+        self.last_action[:] = 0.0  # a lost drone commands nothing
         for name in self.agents:
             action = np.asarray(actions[name], dtype=np.float64)
             if action.shape != (2,):
                 raise ValueError(f"action of {name} has shape {action.shape}; expected (2,)")
-            setpoints[self.agent_name_mapping[name], :2] = self.max_speed * np.clip(action, -1, 1)
+            self.last_action[self.agent_name_mapping[name]] = np.clip(action, -1, 1)
+        setpoints[:, :2] = self.max_speed * self.last_action
         climb = self.altitude_gain * (self.altitude - self.position[:, 2])
         setpoints[:, 3] = np.clip(climb, -self.max_speed, self.max_speed)
         self.aviary.set_all_setpoints(setpoints)
@@ -275,6 +281,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         """Positions and world-frame velocities of every drone, ``[N, 3]``, and the constraints."""
         aviary = self.aviary
         self.position = np.array([drone.state[3] for drone in aviary.drones])
+        self.attitude = np.array([drone.state[1][:2] for drone in aviary.drones])  # roll, pitch
         self.velocity = np.array([aviary.getBaseVelocity(drone.Id)[0] for drone in aviary.drones])
         self.constraints = pair_constraints(
             self.position,
@@ -298,13 +305,15 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             [
                 self.position,
                 self.velocity,
+                self.attitude,
+                self.last_action,
                 self.goal[:, :2] - self.position[:, :2],
                 np.concatenate([relative_position, relative_velocity], axis=2).reshape(
                     self.n_agents, -1
                 ),
             ],
             axis=1,
-        ).astype(np.float32)  # [N, 8 + 6K]
+        ).astype(np.float32)  # [N, 12 + 6K]
         return {name: rows[self.agent_name_mapping[name]] for name in self.agents}
 
     def _infos(self, contacts: np.ndarray) -> dict[str, dict]:
