@@ -224,32 +224,13 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         missing = [name for name in self.agents if name not in actions]
         if missing:
             raise ValueError(f"no action given for agent(s) {missing}")
-        setpoints = np.zeros((self.n_agents, 4))  # vx, vy, yaw rate, vz
-        self.last_action[:] = 0.0  # a lost drone commands nothing
+        action = np.zeros((self.n_agents, 2))  # a lost drone commands nothing
         for name in self.agents:
-            action = np.asarray(actions[name], dtype=np.float64)
-            if action.shape != (2,):
-                raise ValueError(f"action of {name} has shape {action.shape}; expected (2,)")
-            self.last_action[self.agent_name_mapping[name]] = np.clip(action, -1, 1)
-        setpoints[:, :2] = self.max_speed * self.last_action
-        climb = self.altitude_gain * (self.altitude - self.position[:, 2])
-        setpoints[:, 3] = np.clip(climb, -self.max_speed, self.max_speed)
-        self.aviary.set_all_setpoints(setpoints)
-        ids = [drone.Id for drone in self.aviary.drones]
-        contacts = np.zeros(self.n_agents, dtype=bool)
-        for _ in range(self.env_step_ratio):  # contacts are cleared every aviary step
-            self.aviary.step()
-            contacts |= self.aviary.contact_array[ids].any(axis=1)
-        self.step_count += 1
-        contacts &= ~self.lost  # a lost drone's contacts are not counted again
-        self.lost |= contacts
-        if contacts.any():  # lost drones fall
-            self.aviary.set_armed([not lost for lost in self.lost])
-        self._read_state()
-        distance = self._goal_distance()
-        progress = self._distance - distance
-        self._distance = distance
-        reward = progress - self.collision_penalty * contacts
+            value = np.asarray(actions[name], dtype=np.float64)
+            if value.shape != (2,):
+                raise ValueError(f"action of {name} has shape {value.shape}; expected (2,)")
+            action[self.agent_name_mapping[name]] = value
+        reward, contacts = self.step_arrays(action)
         truncated = self.step_count >= self.max_steps
         observations = self._observations()
         infos = self._infos(contacts.astype(np.float64))
@@ -260,6 +241,59 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             name for name in self.agents if not (terminations[name] or truncations[name])
         ]
         return observations, rewards, terminations, truncations, infos
+
+    def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One agent step of every drone, the array form of :meth:`step`.
+
+        Args:
+            action: ``[N, 2]``, clipped to ``[−1, 1]``; a lost drone's is ignored.
+
+        Returns:
+            The reward ``[N]`` (0 for a drone lost before this step) and the contacts
+            ``[N]`` (bool: the drones lost in this step).
+        """
+        was_lost = self.lost.copy()
+        self.last_action = np.where(was_lost[:, None], 0.0, np.clip(action, -1.0, 1.0))
+        setpoints = np.zeros((self.n_agents, 4))  # vx, vy, yaw rate, vz
+        setpoints[:, :2] = self.max_speed * self.last_action
+        climb = self.altitude_gain * (self.altitude - self.position[:, 2])
+        setpoints[:, 3] = np.clip(climb, -self.max_speed, self.max_speed)
+        self.aviary.set_all_setpoints(setpoints)
+        ids = [drone.Id for drone in self.aviary.drones]
+        contacts = np.zeros(self.n_agents, dtype=bool)
+        for _ in range(self.env_step_ratio):  # contacts are cleared every aviary step
+            self.aviary.step()
+            contacts |= self.aviary.contact_array[ids].any(axis=1)
+        self.step_count += 1
+        contacts &= ~was_lost  # a lost drone's contacts are not counted again
+        self.lost |= contacts
+        if contacts.any():  # lost drones fall
+            self.aviary.set_armed([not lost for lost in self.lost])
+        self._read_state()
+        distance = self._goal_distance()
+        progress = self._distance - distance
+        self._distance = distance
+        reward = np.where(was_lost, 0.0, progress - self.collision_penalty * contacts)
+        return reward, contacts
+
+    def observation_rows(self) -> np.ndarray:
+        """Every drone's observation, lost ones included, ``[N, 12 + 6K]`` (float32)."""
+        partner = self.constraints.partner  # [N, K]
+        relative_position = self.position[partner] - self.position[:, None]  # [N, K, 3]
+        relative_velocity = self.velocity[partner] - self.velocity[:, None]  # [N, K, 3]
+        return np.concatenate(
+            [
+                self.position,
+                self.velocity,
+                self.attitude,
+                self.last_action,
+                self.goal[:, :2] - self.position[:, :2],
+                np.concatenate([relative_position, relative_velocity], axis=2).reshape(
+                    self.n_agents, -1
+                ),
+            ],
+            axis=1,
+        ).astype(np.float32)
 
     def close(self) -> None:
         """Disconnect PyBullet."""
@@ -298,22 +332,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         return np.linalg.norm(self.goal[:, :2] - self.position[:, :2], axis=1)  # [N]
 
     def _observations(self) -> dict[str, np.ndarray]:
-        partner = self.constraints.partner  # [N, K]
-        relative_position = self.position[partner] - self.position[:, None]  # [N, K, 3]
-        relative_velocity = self.velocity[partner] - self.velocity[:, None]  # [N, K, 3]
-        rows = np.concatenate(
-            [
-                self.position,
-                self.velocity,
-                self.attitude,
-                self.last_action,
-                self.goal[:, :2] - self.position[:, :2],
-                np.concatenate([relative_position, relative_velocity], axis=2).reshape(
-                    self.n_agents, -1
-                ),
-            ],
-            axis=1,
-        ).astype(np.float32)  # [N, 12 + 6K]
+        rows = self.observation_rows()
         return {name: rows[self.agent_name_mapping[name]] for name in self.agents}
 
     def _infos(self, contacts: np.ndarray) -> dict[str, dict]:
