@@ -310,7 +310,8 @@ def save_plots(
 ) -> None:
     """Trajectory plots of the first ``count`` worlds' first episodes, each path printed."""
     base = base_env(env)
-    radii = base.simulator.world.entities.size
+    simulator = getattr(base, "simulator", None)  # the particle world's (sizes to draw)
+    radii = None if simulator is None else simulator.world.entities.size
     rewards = sum(rollout["next", group, "reward"].sum((-2, -1)) for group in groups)  # [B, T]
     positions = agent_positions(rollout, groups)
     done = rollout["next", "done"].squeeze(-1)
@@ -320,8 +321,8 @@ def save_plots(
             positions[index, :length].numpy(),
             rollout["entity_position"][index, 0].numpy(),
             out / f"trajectory_{index}.png",
-            agent_radius=float(radii[0]),
-            entity_radii=radii[base.n_agents :],
+            agent_radius=None if radii is None else float(radii[0]),
+            entity_radii=None if radii is None else radii[base.n_agents :],
             title=f"{scenario}, episode reward {rewards[index, :length].sum():.1f}",
         )
         print(f"trajectory plot: {path}")

@@ -38,7 +38,9 @@ own, as ``optional``: composing ``conf/`` without this module registered gives n
 - ``collector_multi_sync``: ``collector/multi_sync.yaml`` (``num_workers``);
 - ``safety_layer``: ``safety/layer.yaml`` and ``learned.yaml`` (the layer and its model);
 - ``algo_<name>``: ``algo/<name>.yaml``, the ``config_class`` of ``ALGORITHMS[name]``
-  (``algo/iddpg.yaml`` extends ``maddpg.yaml`` and so takes ``algo_maddpg``).
+  (``algo/iddpg.yaml`` extends ``maddpg.yaml`` and so takes ``algo_maddpg``);
+- ``env_particle``: the particle world's ``action_format`` and ``group_map``, named by no
+  file (a scenario's file holds parameters beyond any schema) and checked where set.
 """
 
 from __future__ import annotations
@@ -93,9 +95,16 @@ class EnvConfig:
     """``conf/env/<scenario>.yaml``; the scenario's own parameters beside these."""
 
     extensible: ClassVar[bool] = True
-    scenario: str = known("torchrl_safe_marl.envs:SCENARIOS")
+    scenario: str = known("torchrl_safe_marl.envs.factory:ENV_NAMES")
     num_envs: int = positive()
     max_steps: int = positive()
+
+
+@dataclass
+class ParticleEnvConfig(EnvConfig):
+    """The particle world's own keys (its scenarios' files set them; ``pyflyt_swarm``'s,
+    an env of its own, has none), checked wherever a config sets them."""
+
     action_format: str = known("torchrl_safe_marl.envs.simulator:ACTION_FORMATS")
     group_map: str = known("torchrl_safe_marl.envs.torchrl:GROUP_MAPS")
 
@@ -235,6 +244,7 @@ SCHEMAS: dict[str, type] = {
     "train": TrainConfig,
     "collector_multi_sync": MultiSyncCollectorConfig,
     "safety_layer": SafetyLayerConfig,
+    "env_particle": ParticleEnvConfig,
 }
 
 

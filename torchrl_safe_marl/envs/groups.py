@@ -1,4 +1,5 @@
-"""The groups of agents of a TorchRL env over :class:`~torchrl_safe_marl.envs.ParticleEnv`.
+"""The groups of agents of a TorchRL env over :class:`~torchrl_safe_marl.envs.ParticleEnv`
+(or an env with its keys, such as the PyFlyt swarm's ``QuadXSwarmBatchEnv``).
 
 What the networks, the losses and the metrics need to know of each group (its size, its
 observation and action widths, its teams), read from the env's specs under any stack of
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 
 from torchrl.envs import EnvBase, TransformedEnv
 
+from torchrl_safe_marl.envs.actuators import Actuator
 from torchrl_safe_marl.envs.torchrl import ParticleEnv
 
 
@@ -26,9 +28,16 @@ class Agents:
     teams: dict[str, slice]  # the scenario's teams in the group where it holds several, else {}
 
 
-def base_env(env: EnvBase) -> ParticleEnv:
-    """The :class:`ParticleEnv` under a stack of transforms."""
+def base_env(env: EnvBase) -> ParticleEnv | EnvBase:
+    """The :class:`ParticleEnv` (or the env with its keys) under a stack of transforms."""
     return env.base_env if isinstance(env, TransformedEnv) else env
+
+
+def actuator_of(env: EnvBase) -> Actuator | None:
+    """The actuator of the particle world's scenario (the UAV's thrust), or ``None``
+    where the scenario has none or the env is not the particle world."""
+    scenario = getattr(base_env(env), "scenario", None)
+    return None if scenario is None else scenario.actuator()
 
 
 def groups_of(env: EnvBase) -> dict[str, Agents]:

@@ -23,7 +23,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transformed
 
 from torchrl_safe_marl.envs import make_env
 from torchrl_safe_marl.envs.episode_sum import EpisodeSum
-from torchrl_safe_marl.envs.groups import agents_of, base_env, groups_of
+from torchrl_safe_marl.envs.groups import actuator_of, agents_of, base_env, groups_of
 from torchrl_safe_marl.envs.scripted import TargetSeekingUAVController
 from torchrl_safe_marl.errors import ConfigError, config_section
 from torchrl_safe_marl.safety import (
@@ -99,7 +99,7 @@ def build_constraint_model(
         )
     if cfg.safety.model == "analytic":
         keys = env.observation_spec.keys(True)
-        actuator = base_env(env).scenario.actuator()
+        actuator = actuator_of(env)
         if actuator is not None and (agents.group, "constraint_force_jacobian") in keys:
             return AnalyticConstraintModel(group=agents.group, actuator=actuator), None
         if (agents.group, "constraint_jacobian") not in keys:
@@ -156,7 +156,7 @@ def build_constraint_model(
             seed=cfg.seed,
             group=agents.group,
             near_weight=pretrain.get("near_weight", 1.0),
-            actuator=base_env(env).scenario.actuator(),
+            actuator=actuator_of(env),
             **options,
         )
 

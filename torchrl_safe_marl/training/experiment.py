@@ -43,6 +43,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.data import TensorDictReplayBuffer
+from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger
 
 from torchrl_safe_marl.algorithms import ALGORITHMS, Algorithm
@@ -71,6 +72,13 @@ from torchrl_safe_marl.training.run_files import (
 )
 
 SPEC_BOUNDS = ("action_low", "action_high")  # state-dict keys that come from the env's spec
+
+
+def episodes_state(env: EnvBase) -> dict[str, Any] | None:
+    """The episodes in progress of ``env``'s particle world, or ``None`` for an env that
+    cannot save them (PyFlyt's PyBullet worlds: a run resumed on it starts new episodes)."""
+    simulator = getattr(base_env(env), "simulator", None)
+    return None if simulator is None else simulator.get_state()
 
 
 def _sizes(node: DictConfig, prefix: str, *keys: str) -> str:
@@ -264,16 +272,21 @@ class Experiment:
         The algorithm's state (networks, optimisers, exploration state), the counters,
         the config (YAML) and, under ``"run"``, what an exact resume needs besides: the
         random-number states, the envs' generators and episodes in progress
-        (:meth:`~torchrl_safe_marl.envs.simulator.ParticleSimulator.get_state`), the
+        (:meth:`~torchrl_safe_marl.envs.simulator.ParticleSimulator.get_state`) and the
         collector's current step (the observations it acts on next, the noise state it
-        carries) and the evaluation schedule; with ``checkpoint.buffer=true``, the
+        carries), where the env can save its episodes (:func:`episodes_state`), and the
+        evaluation schedule; with ``checkpoint.buffer=true``, the
         replay buffer under ``"buffer"`` (TorchRL's ``state_dict``: its storage and
         write cursor).
         """
-        envs = {"eval": base_env(self.eval_env).simulator.get_state()}
+        envs: dict[str, Any] = {}
+        eval_state = episodes_state(self.eval_env)
+        if eval_state is not None:
+            envs["eval"] = eval_state
         run: dict[str, Any] = {"rng": rng_state()}
-        if self._collector is not None and self.cfg.collector.kind == "sync":
-            envs["train"] = base_env(self.env).simulator.get_state()
+        train_state = episodes_state(self.env) if self._collector is not None else None
+        if train_state is not None and self.cfg.collector.kind == "sync":
+            envs["train"] = train_state
             # The collector's current step lives in its private carrier: TorchRL's collector
             # state_dict leaves the carrier out (load_state_dict starts a fresh trajectory) and
             # no public attribute gives it (the review of pytorch/rl#4230 notes it is not saved)

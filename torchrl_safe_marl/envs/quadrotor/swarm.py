@@ -212,7 +212,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
         self.lost = np.zeros(self.n_agents, dtype=bool)
         self.last_action = np.zeros((self.n_agents, 2))
         self._read_state()
-        self._distance = self._goal_distance()
+        self.distance = self._goal_distance()
         contacts = np.zeros(self.n_agents)
         return self._observations(), self._infos(contacts)
 
@@ -271,8 +271,8 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
             self.aviary.set_armed([not lost for lost in self.lost])
         self._read_state()
         distance = self._goal_distance()
-        progress = self._distance - distance
-        self._distance = distance
+        progress = self.distance - distance
+        self.distance = distance
         reward = np.where(was_lost, 0.0, progress - self.collision_penalty * contacts)
         return reward, contacts
 
@@ -348,7 +348,7 @@ class QuadXSwarmEnv(MAQuadXBaseEnv):
                 "position": self.position[i].astype(np.float32),
                 "velocity": self.velocity[i].astype(np.float32),
                 "goal": self.goal[i].astype(np.float32),
-                "distance": float(self._distance[i]),
-                "reached": float(self._distance[i] < self.goal_radius),
+                "distance": float(self.distance[i]),
+                "reached": float(self.distance[i] < self.goal_radius),
             }
         return infos
