@@ -4,18 +4,23 @@ Needs the ``pyflyt`` extra (``pip install ".[pyflyt]"``). Three parts:
 
 * ``fit``: Dalal et al.'s step 1 on PyFlyt. ``fit_constraint_model`` is fitted on
   ``--fit-episodes`` episodes of the ``--fit-agents``-drone swap flown with random
-  velocity commands (:data:`FIT_RECIPES`: uniformly random, Dalal's; and the
-  fly-to-target controller with half its commands random, whose drones meet), and its
+  velocity commands (:data:`FIT_RECIPES`: uniformly random, Dalal's; the fly-to-target
+  controller with half its commands random, whose drones meet; and that controller's
+  commands each held for 3 agent steps, the model fitted on the change over them,
+  ``c(s_{t+3}) ≈ c(s_t) + g(o_t)ᵀa_t``, then refitted in three more rounds on episodes
+  flown behind the layer with the model of the round before, :func:`fit_one`), and its
   held-out R² of the constraint change ``Δc`` is printed beside that of the env's
   first-order jacobian, as ``benchmarks/constraint_model.py`` reports it for our own
-  env. The model of :data:`LAYER_RECIPE` is saved to ``<out>/constraint_model_k<K>.pt``
-  (:func:`model_path`): a model reads the observation of ``K`` nearest drones, so the
-  ``learned`` flights at N take the model of N's ``K`` (N = 4 one fitted with
-  ``--fit-agents 4``, N = 8 and 16 the default's).
+  env (for a held recipe the change is over the hold, and the first-order column is
+  the env's one-step jacobian against it). The model of :data:`LAYER_RECIPE` is saved
+  to ``<out>/constraint_model_k<K>.pt`` (:func:`model_path`): a model reads the
+  observation of ``K`` nearest drones, so the ``learned`` flights at N take the model
+  of N's ``K`` (N = 4 one fitted with ``--fit-agents 4``, N = 8 and 16 the default's).
 * ``fly``: the scripted fly-to-target velocity controller
   (:class:`~torchrl_safe_marl.envs.quadrotor.controller.FlyToTarget`) at each N of
   ``--agents``, on the antipodal swap and on random targets, ``--seeds`` seeds ×
-  ``--episodes`` episodes of at most ``--duration`` seconds: alone, behind the layer
+  ``--episodes`` episodes of at most ``--duration`` seconds (seeds from
+  ``--seed-offset``, 0: the evaluation's; tune on others): alone, behind the layer
   with the env's first-order model (:class:`~torchrl_safe_marl.safety.AnalyticConstraintModel`)
   and behind the layer with the learned model (:data:`LAYER`). Per method: drones lost
   to collisions (per episode, and the episodes that lost any), the share of drones that
@@ -33,7 +38,7 @@ flights merged row by row over runs) and ``<out>/table_<part>.md``
     python -m benchmarks.quadrotor_safety [--part fit|fly|timing|all] [--agents 4,8,16]
         [--targets swap,random] [--seeds 3] [--episodes 10] [--duration 20]
         [--methods alone,first-order,learned] [--fit-agents 8] [--fit-episodes 12]
-        [--model PATH]
+        [--model PATH] [--seed-offset 0] [--layer-rho 100]
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import EnvBase, TransformedEnv
 
 from benchmarks.timing import interleaved_rates, markdown_table
@@ -70,11 +75,23 @@ ENV = {"clearance": 0.3, "horizon": 2.0, "lag": 0.65, "radius": 2.0, "agent_hz":
 # joint: the two drones of a pair share its correction (per-agent "qp" projections each
 # spend the pair's whole margin, and together overshoot it)
 LAYER = {"solver": "joint", "soft": True, "rho": 100.0, "margin": 0.1}
+# hold: each command held for that many agent steps, the change fitted over them
+# (c(s_{t+H}) ≈ c(s_t) + g(o_t)ᵀa_t; 1: Dalal's one-step transitions)
+# rounds: refits on more episodes flown behind the layer with the model of the round
+# before (:func:`fit_one`); fit: settings of :data:`FIT` this recipe changes
 FIT_RECIPES = {
-    "random commands": {"policy": None, "random_fraction": 0.0},
-    "fly-to-target, half random": {"policy": "fly", "random_fraction": 0.5},
+    "random commands": {"policy": None, "random_fraction": 0.0, "hold": 1},
+    "fly-to-target, half random": {"policy": "fly", "random_fraction": 0.5, "hold": 1},
+    "held 3 steps, 3 rounds behind the layer": {
+        "policy": "fly",
+        "random_fraction": 0.5,
+        "hold": 3,
+        "rounds": 3,
+        "round_episodes": 24,
+        "fit": {"hidden": 64, "activation": "tanh", "epochs": 60},
+    },
 }
-LAYER_RECIPE = "fly-to-target, half random"
+LAYER_RECIPE = "held 3 steps, 3 rounds behind the layer"
 FIT = {"hidden": 32, "epochs": 30, "batch_size": 256, "lr": 1e-3}
 METHODS = ("alone", "first-order", "learned")
 
@@ -114,7 +131,7 @@ def fit(args: argparse.Namespace, out: Path) -> dict[str, dict]:
     """Dalal's step 1 on PyFlyt for each recipe of :data:`FIT_RECIPES` at ``--fit-agents``,
     and the model of :data:`LAYER_RECIPE` for each other ``K`` of ``--agents`` (at the
     smallest N of that ``K``): ``{N: {recipe: report}}`` (module docstring)."""
-    fits = {args.fit_agents: list(FIT_RECIPES)}
+    fits = {args.fit_agents: args.recipes or list(FIT_RECIPES)}
     for n_agents in sorted(args.agents):
         if all(n_constraints(n_agents) != n_constraints(n) for n in fits):
             fits[n_agents] = [LAYER_RECIPE]
@@ -126,29 +143,53 @@ def fit(args: argparse.Namespace, out: Path) -> dict[str, dict]:
 
 
 def fit_one(args: argparse.Namespace, out: Path, n_agents: int, name: str) -> dict:
-    """One recipe of :data:`FIT_RECIPES` fitted on the ``n_agents``-drone swap."""
+    """One recipe of :data:`FIT_RECIPES` fitted on the ``n_agents``-drone swap.
+
+    With ``rounds`` the recipe goes on after its first fit: each round collects
+    ``round_episodes`` more episodes with the fly-to-target controller behind the layer
+    (:data:`LAYER`) with the model of the round before (half its commands random, as the
+    first round's; the layer's command is taken at each window's start and held with
+    it), and refits on all the transitions so far: the states the layer visits, which
+    the controller alone never reaches (drones held close, circling each other).
+    The report of every round is kept; the last round's model is the recipe's."""
     recipe = FIT_RECIPES[name]
     steps = int(args.duration * ENV["agent_hz"])
     env = swarm(n_agents, "swap", args.duration, seed=args.seed)
-    policy = FlyToTarget() if recipe["policy"] == "fly" else None
+    fit_options = {**FIT, **recipe.get("fit", {})}
     start = time.perf_counter()
-    data = collect_transitions(
-        env,
-        args.fit_episodes,
-        steps_per_episode=steps,
-        seed=args.seed,
-        policy=policy,
-        random_fraction=recipe["random_fraction"],
-    )
-    flying = data["observation"].abs().sum(-1) > 0  # a lost drone's entries are zero
-    model, report = fit_constraint_model(None, data=data[flying], seed=args.seed, **FIT)
+    data, model = None, None
+    reports = []
+    for round_ in range(1 + recipe.get("rounds", 0)):
+        if round_ == 0:
+            policy = FlyToTarget() if recipe["policy"] == "fly" else None
+            episodes, seed = args.fit_episodes, args.seed
+        else:
+            policy = TensorDictSequential(FlyToTarget(), SafetyLayer(model, **LAYER))
+            episodes, seed = recipe["round_episodes"], args.seed + 1000 * round_
+        more = collect_transitions(
+            env,
+            episodes,
+            steps_per_episode=steps,
+            seed=seed,
+            policy=policy,
+            random_fraction=recipe["random_fraction"],
+            hold=recipe.get("hold", 1),
+        )
+        more = more[more["observation"].abs().sum(-1) > 0]  # a lost drone's entries are zero
+        data = more if data is None else torch.cat([data, more])
+        model, report = fit_constraint_model(None, data=data, seed=args.seed, **fit_options)
+        reports.append(_report_dict(report))
+        print(f"\nN = {n_agents}, {name}, round {round_}: {report.num_train} training transitions")
+        print(report.summary(), flush=True)
     seconds = time.perf_counter() - start
     env.close()
-    print(f"\nN = {n_agents}, {name}: {report.num_train} training transitions, {seconds:.0f} s")
-    print(report.summary())
+    print(f"N = {n_agents}, {name}: {seconds:.0f} s")
     if name == LAYER_RECIPE:
         model.save(model_path(out, n_agents))
-    return {"report": _report_dict(report), "seconds": seconds}
+    result = {"report": reports[-1], "seconds": seconds, "recipe": recipe}
+    if len(reports) > 1:
+        result["rounds"] = reports
+    return result
 
 
 FIT_HEADER = (
@@ -177,20 +218,22 @@ def fit_rows(fits: dict[str, dict]) -> list[list]:
     rows = []
     for n_agents, recipes in fits.items():
         for name, result in recipes.items():
-            report = result["report"]
-            rows.append(
-                [
-                    int(n_agents),
-                    n_constraints(int(n_agents)),
-                    name,
-                    report["num_train"] + report["num_heldout"],
-                    spread(report["heldout_r2_change"]),
-                    spread(report["analytic_r2_change"]),
-                    spread(report["heldout_r2_change_near"]),
-                    spread(report["analytic_r2_change_near"]),
-                    spread(report["jacobian_r2"]),
-                ]
-            )
+            rounds = result.get("rounds", [result["report"]])
+            for round_, report in enumerate(rounds):
+                label = name if len(rounds) == 1 else f"{name}: round {round_}"
+                rows.append(
+                    [
+                        int(n_agents),
+                        n_constraints(int(n_agents)),
+                        label,
+                        report["num_train"] + report["num_heldout"],
+                        spread(report["heldout_r2_change"]),
+                        spread(report["analytic_r2_change"]),
+                        spread(report["heldout_r2_change_near"]),
+                        spread(report["analytic_r2_change_near"]),
+                        spread(report["jacobian_r2"]),
+                    ]
+                )
     return rows
 
 
@@ -244,13 +287,14 @@ def fly(args: argparse.Namespace, out: Path) -> list[dict]:
                         )
                     env = behind_layer(env, LearnedConstraintModel.load(path), args.layer_rho)
                 episodes = []
-                for seed in range(args.seeds):
+                for seed in range(args.seed_offset, args.seed_offset + args.seeds):
                     env.set_seed(seed)
                     for _ in range(args.episodes):
                         episodes.append(fly_episode(env, FlyToTarget(), 1.0 / ENV["agent_hz"]))
                 env.close()
                 row = summarise(n_agents, targets, method, episodes)
                 row["seconds"] = time.perf_counter() - start
+                row["seeds"] = [args.seed_offset, args.seed_offset + args.seeds - 1]
                 rows.append(row)
                 print(markdown_table(FLY_HEADER, [fly_row(row)]).splitlines()[-1], flush=True)
     return rows
@@ -366,10 +410,23 @@ def main() -> None:
     parser.add_argument("--targets", default="swap,random")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--seed-offset",
+        type=int,
+        default=0,
+        help="fly: the first seed (seeds offset … offset + seeds − 1; 0–2 are the evaluation's, "
+        "tune on others, e.g. 100)",
+    )
     parser.add_argument("--episodes", type=int, default=10, help="episodes a seed")
     parser.add_argument("--duration", type=float, default=20.0, help="episode length (s)")
     parser.add_argument("--fit-agents", type=int, default=8)
     parser.add_argument("--fit-episodes", type=int, default=12)
+    parser.add_argument(
+        "--recipes",
+        default=None,
+        help="fit: the recipes of FIT_RECIPES to fit at --fit-agents, separated by ';' "
+        "(default all; the others' results are kept)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the fit")
     parser.add_argument("--model", default=None, help="a constraint_model.pt for 'learned'")
     parser.add_argument(
@@ -383,6 +440,10 @@ def main() -> None:
     args.agents = [int(n) for n in args.agents.split(",")]
     args.targets = args.targets.split(",")
     args.methods = args.methods.split(",")
+    args.recipes = args.recipes.split(";") if args.recipes else None
+    unknown_recipes = sorted(set(args.recipes or ()) - set(FIT_RECIPES))
+    if unknown_recipes:
+        parser.error(f"unknown recipes {unknown_recipes}; known: {', '.join(FIT_RECIPES)}")
     unknown = sorted(set(args.methods) - set(METHODS))
     if unknown:
         parser.error(f"unknown methods {unknown}; known: {', '.join(METHODS)}")
@@ -395,7 +456,9 @@ def main() -> None:
     results.setdefault("args", {})[args.part] = vars(args)  # the last run of each part
     tables = []
     if args.part in ("fit", "all"):
-        results["fit"] = {**results.get("fit", {}), **fit(args, out)}
+        fits = results.setdefault("fit", {})
+        for n_agents, recipes in fit(args, out).items():  # merged recipe by recipe
+            fits[n_agents] = {**fits.get(n_agents, {}), **recipes}
         tables.append(
             "Held-out R² of the constraint change (range over the K constraints):\n\n"
             + markdown_table(FIT_HEADER, fit_rows(results["fit"]))

@@ -17,7 +17,10 @@ With ``action_input`` the networks read the observation and the action, ``g(o, a
 that act nonlinearly. The fit can weight the transitions whose constraint the step can
 violate (``c_k ≤ 0 < c_k + reach_k``, see
 :class:`~torchrl_safe_marl.safety.fit_report.FitReport`) by ``near_weight``, relative to
-the others' 1.
+the others' 1. With ``hold = H > 1`` every action is held for ``H`` agent steps and the
+model is fitted on the change over them, ``‖c_k(s_{t+H}) − (c_k(s_t) + g(o_t; w_k)ᵀa_t)‖²``
+(:mod:`~torchrl_safe_marl.safety.transitions`): the effect of a command held, for an env
+whose actuators answer late, where one step's change is mostly the earlier commands'.
 
 Examples:
     >>> from torchrl_safe_marl.envs import ParticleEnv
@@ -76,6 +79,7 @@ def fit_constraint_model(
     near_weight: float = 1.0,
     actuator: Actuator | None = None,
     data: TensorDictBase | None = None,
+    hold: int = 1,
 ) -> tuple[LearnedConstraintModel, FitReport]:
     """Collect transitions (random actions by default) and fit ``g(o; w_k)`` (Dalal step 1).
 
@@ -100,12 +104,21 @@ def fit_constraint_model(
         actuator: the env's force map, when it writes ``(group, "constraint_force_jacobian")``
             rather than ``∂c/∂a``: the report then compares with the env's first-order model.
         data: transitions from :func:`collect_transitions` to fit on instead of new ones.
+        hold: ``H``: each action is held for ``H`` agent steps and the model fitted on
+            ``c_k(s_{t+H}) ≈ c_k(s_t) + g(o_t; w_k)ᵀa_t``, see :func:`collect_transitions`
+            (1, the default: Dalal et al.'s one-step transitions). How the transitions are
+            collected: with ``data`` (collected with their own ``hold``) it must stay 1.
 
     Returns:
         the fitted :class:`LearnedConstraintModel` (reading ``(group, "observation")``, and
         with action input the action, the constraints and their partners), its :class:`FitReport`.
     """
     _check_fit_options(env, data, holdout, near_weight)
+    if data is not None and hold != 1:
+        raise ValueError(
+            f"hold={hold!r} sets how transitions are collected: with data, collect them "
+            "with collect_transitions(..., hold=...) and leave hold at 1"
+        )
     if data is None:
         data = collect_transitions(
             env,
@@ -117,6 +130,7 @@ def fit_constraint_model(
             random_fraction=random_fraction,
             action_noise=action_noise,
             partner_observation=partner_observation,
+            hold=hold,
         )
     coupled = _coupling(data, coupled, partner_observation)
     generator = torch.Generator().manual_seed(seed)

@@ -14,6 +14,15 @@ constraint ``k`` (constraints sorted nearest first then compare different pairs)
 asked ``partner_observation`` ``[S, K, O]`` (zero where none); when it writes its
 jacobian, ``jacobian`` ``[S, K, A]``, and its force jacobian, ``force_jacobian``
 ``[S, K, D]``.
+
+With ``hold = H > 1`` every action (random or the behaviour's) is held for ``H`` agent
+steps and a transition spans them: ``(o_t, a_t, c_t, c_{t+H})`` with
+``a_t = a_{t+1} = … = a_{t+H−1}``, the windows starting at ``t = 0, H, 2H, …`` of each
+rollout (a window that holds a reset is dropped, and ``valid`` compares the partners
+at ``t`` and ``t + H``). The model fitted on them predicts the change of the
+constraints while the command is held, ``c(s_{t+H}) ≈ c(s_t) + g(o_t)ᵀa_t``: for an
+actuator that answers a command late (a quadrotor's velocity loop) the effect the
+safety layer relies on, where one step's change is mostly that of the commands before.
 """
 
 from __future__ import annotations
@@ -27,6 +36,43 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 
 __all__ = ["collect_transitions"]
+
+
+class _Held(TensorDictModuleBase):
+    """Each action of ``behaviour`` (``None``: uniformly random ones of the env's spec)
+    held for ``hold`` calls: the behaviour runs at calls ``0, hold, 2·hold, …`` since
+    the last :meth:`restart`, and the calls between repeat its action."""
+
+    def __init__(
+        self,
+        behaviour: TensorDictModuleBase | None,
+        env: EnvBase,
+        action_key: NestedKey,
+        hold: int,
+    ) -> None:
+        super().__init__()
+        self.behaviour = behaviour
+        self.spec = env.full_action_spec[action_key]
+        self.action_key = action_key
+        self.hold = hold
+        self.in_keys = list(behaviour.in_keys) if behaviour is not None else []
+        self.out_keys = [action_key]
+        self.restart()
+
+    def restart(self) -> None:
+        """The next call runs the behaviour (a new rollout begins)."""
+        self._calls = 0
+        self._action: torch.Tensor | None = None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._calls % self.hold == 0 or self._action is None:
+            if self.behaviour is None:
+                self._action = self.spec.rand()
+            else:
+                self._action = self.behaviour(tensordict).get(self.action_key)
+        self._calls += 1
+        tensordict.set(self.action_key, self._action.clone())
+        return tensordict
 
 
 class _MixedBehaviour(TensorDictModuleBase):
@@ -79,6 +125,7 @@ def collect_transitions(
     random_fraction: float = 0.0,
     action_noise: float = 0.0,
     partner_observation: bool = False,
+    hold: int = 1,
     observation_key: NestedKey | None = None,
     action_key: NestedKey | None = None,
     constraint_key: NestedKey | None = None,
@@ -111,6 +158,9 @@ def collect_transitions(
             added to its actions (then clipped to the action box).
         partner_observation: also keep the observation of each constraint's partner
             (``K`` observations a transition: memory).
+        hold: ``H``, the agent steps each action is held and each transition spans,
+            ``(o_t, a_t, c_t, c_{t+H})`` (module docstring); 1, the default, is one step
+            of a new action each step (Dalal et al.'s transitions).
         observation_key, action_key, constraint_key, partner_key, jacobian_key,
         force_jacobian_key: the keys, by default ``(group, "observation")``,
             ``(group, "action")``, ``(group, "constraint")``,
@@ -131,10 +181,13 @@ def collect_transitions(
         torch.Size([3, 3])
     """
     _check_behaviour(policy, random_fraction, action_noise)
+    _check_hold(hold, steps_per_episode)
     action_key = action_key or (group, "action")
     if policy is not None:
         policy = _MixedBehaviour(policy, env, action_key, random_fraction, action_noise)
-    data = _rollout_steps(env, num_episodes, steps_per_episode, seed, policy)  # [R·B·T]
+    if hold > 1:
+        policy = _Held(policy, env, action_key, hold)
+    data = _rollout_steps(env, num_episodes, steps_per_episode, seed, policy, hold)  # [R·B·W]
     out = _flat_fields(
         data,
         observation_key or (group, "observation"),
@@ -201,15 +254,27 @@ def _check_behaviour(
         )
 
 
+def _check_hold(hold: int, steps_per_episode: int) -> None:
+    """A ``ValueError`` for a ``hold`` that is not a positive integer or that is longer
+    than a rollout (no window would fit)."""
+    if isinstance(hold, bool) or int(hold) != hold or hold < 1:
+        raise ValueError(f"hold must be a positive integer (agent steps), got {hold!r}")
+    if hold > steps_per_episode:
+        raise ValueError(
+            f"hold={hold} is longer than a rollout (steps_per_episode={steps_per_episode})"
+        )
+
+
 def _rollout_steps(
     env: EnvBase,
     num_episodes: int,
     steps_per_episode: int,
     seed: int | None,
     policy: TensorDictModuleBase | None,
+    hold: int = 1,
 ) -> TensorDictBase:
-    """Enough rollouts for ``num_episodes``, every step flat, ``[R·B·T]``; the global
-    torch RNG is left as it was."""
+    """Enough rollouts for ``num_episodes``, every step (or with ``hold`` every window of
+    :func:`_windows`) flat, ``[R·B·W]``; the global torch RNG is left as it was."""
     num_rollouts = max(1, math.ceil(num_episodes / max(1, env.batch_size.numel())))
     rollouts = []
     with torch.random.fork_rng():
@@ -218,9 +283,31 @@ def _rollout_steps(
             env.set_seed(seed)
         with torch.no_grad():
             for _ in range(num_rollouts):
+                if isinstance(policy, _Held):
+                    policy.restart()
                 rollout = env.rollout(steps_per_episode, policy, break_when_any_done=False)
-                rollouts.append(rollout)
+                rollouts.append(rollout if hold == 1 else _windows(rollout, hold))
     return torch.cat([r.reshape(-1) for r in rollouts])
+
+
+def _windows(rollout: TensorDictBase, hold: int) -> TensorDictBase:
+    """The windows of ``hold`` steps of a rollout ``[*B, T]``, flat ``[S']``: each the
+    step at its start ``t`` with ``"next"`` the state after its last step ``t + hold − 1``;
+    windows with a reset inside (a ``done`` before their last step) are dropped."""
+    steps = rollout.shape[-1]
+    starts = torch.arange(0, steps - hold + 1, hold)  # [W]
+    first = rollout[..., starts].clone()
+    first.set("next", rollout[..., starts + hold - 1].get("next").clone())
+    done = rollout.get(("next", "done"), None)
+    if done is None:
+        return first.reshape(-1)
+    done = done.reshape(*rollout.shape, -1).any(-1)  # [*B, T]
+    inside = (
+        torch.stack([done[..., starts + j] for j in range(hold - 1)], dim=-1).any(-1)
+        if hold > 1
+        else torch.zeros_like(done[..., starts])
+    )  # [*B, W]
+    return first.reshape(-1)[~inside.reshape(-1)]
 
 
 def _of_partners(values: torch.Tensor, partner: torch.Tensor) -> torch.Tensor:
