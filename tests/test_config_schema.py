@@ -146,6 +146,10 @@ def test_open_groups_take_the_parameters_of_their_kind() -> None:
         (["safety=layer", "safety.model=exact"], "safety.model='exact' is unknown; known: "),
         (["safety=layer", "algo.critic_action=raw"], "algo.critic_action='raw' is unknown"),
         (
+            ["safety=layer", "safety.pretrain.hold=0"],
+            "safety.pretrain.hold must be a positive integer, got 0",
+        ),
+        (
             ["safety=layer", "safety.pretrain.behaviour=expert"],
             "safety.pretrain.behaviour='expert'",
         ),

@@ -92,6 +92,23 @@ def test_safe_maddpg_trains_resumes_and_evaluates_on_pyflyt(tmp_path) -> None:
     assert (tmp_path / "eval" / "trajectory_0.png").is_file()
 
 
+def test_the_learned_layer_fits_on_held_commands_through_the_app(tmp_path) -> None:
+    overrides = [
+        *PYFLYT_RUN,
+        "safety=learned",
+        "safety.pretrain.hold=3",
+        "safety.pretrain.episodes=2",
+        "safety.pretrain.epochs=2",
+        "safety.pretrain.hidden=16",
+        "collector.total_frames=200",
+        "eval.interval_frames=200",
+    ]
+    experiment = Experiment(compose_config(overrides, tmp_path))
+    assert experiment.fit is not None and len(experiment.fit.heldout_r2) == 2  # K = 2
+    assert (tmp_path / "constraint_model.pt").is_file()
+    assert np.isfinite(experiment.run()["episode_reward"])
+
+
 def test_the_swap_experiment_composes_both_arms() -> None:
     for safety in ("off", "joint"):
         cfg = compose_config(["+experiment=pyflyt_swap", f"safety={safety}"])

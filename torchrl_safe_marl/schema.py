@@ -166,6 +166,7 @@ class PretrainConfig:
     random_fraction: float = MISSING
     action_noise: float = MISSING
     near_weight: float = MISSING
+    hold: int = positive(integer=True)
     load: str | None = MISSING
 
 

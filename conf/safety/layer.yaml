@@ -34,4 +34,6 @@ pretrain:                # safety.model=learned only: Dalal step 1, episodes of 
   random_fraction: 0.3   # behaviour=scripted: share of agent-steps that take a uniform random action
   action_noise: 0.3      # behaviour=scripted: std of a Gaussian noise on the controller's actions
   near_weight: 1.0       # loss weight of the transitions the step can make unsafe (the others: 1)
+  hold: 1                # agent steps each pretraining action is held, fitting c(s_t+H) ≈ c(s_t) + g(o_t)ᵀa_t
+                         # (1: Dalal's one-step fit; 3 on PyFlyt's quadcopters, which answer a command late)
   load: null             # path of a saved model (constraint_model.pt of an earlier run) to skip the fit

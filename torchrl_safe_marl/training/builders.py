@@ -156,6 +156,7 @@ def build_constraint_model(
             seed=cfg.seed,
             group=agents.group,
             near_weight=pretrain.get("near_weight", 1.0),
+            hold=pretrain.get("hold", 1),  # runs configured before the key: one step
             actuator=actuator_of(env),
             **options,
         )
