@@ -90,20 +90,10 @@ def test_fit_on_held_commands_learns_the_held_effect():
     one_step = collect_transitions(env, num_episodes=64, steps_per_episode=24, seed=1)
     model_held, report_held = fit_constraint_model(None, data=held, epochs=15, lr=3e-3)
     model_one, _ = fit_constraint_model(None, data=one_step, epochs=15, lr=3e-3)
-    partner_action = held["partner_action"]
-    error_held = model_held.loss(
-        held["observation"],
-        held["action"],
-        held["constraint"],
-        held["next_constraint"],
-        partner_action=partner_action,
-    )
-    error_one = model_one.loss(
-        held["observation"],
-        held["action"],
-        held["constraint"],
-        held["next_constraint"],
-        partner_action=partner_action,
+    fields = ("observation", "action", "constraint", "next_constraint")
+    error_held, error_one = (
+        model.loss(*(held[name] for name in fields), partner_action=held["partner_action"])
+        for model in (model_held, model_one)
     )
     assert error_held < 0.9 * error_one
     with torch.no_grad():

@@ -47,6 +47,7 @@ Episodes that end are reset by TorchRL's usual ``_reset`` mechanism (collectors 
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterable
 
 import numpy as np
 import torch
@@ -238,12 +239,12 @@ class ParticleEnv(EnvBase):
             )
             reward[group] = Composite({"reward": unbounded(1)}, shape=shape, device=device)
             done[group] = Composite(
-                {key: _done_spec((*shape, 1), device) for key in DONE_KEYS},
+                {key: done_spec((*shape, 1), device) for key in DONE_KEYS},
                 shape=shape,
                 device=device,
             )
         for key in DONE_KEYS:
-            done[key] = _done_spec((num_envs, 1), device)
+            done[key] = done_spec((num_envs, 1), device)
         observation["cost"] = Unbounded(shape=(num_envs, 1), dtype=torch.float32, device=device)
         n_others = self.simulator.world.n_entities - self.n_agents
         observation["entity_position"] = Unbounded(
@@ -261,7 +262,7 @@ class ParticleEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         env_ids = None
         if tensordict is not None:
-            mask = self._reset_mask(tensordict)
+            mask = reset_mask(tensordict, self.num_envs, self.group_map)
             if mask is not None:
                 env_ids = np.flatnonzero(mask)
         self.simulator.reset(env_ids)
@@ -290,16 +291,6 @@ class ParticleEnv(EnvBase):
     def _observe(self) -> Observation:
         # positions and velocities as views: _build converts them straight away
         return self.simulator.observe(constraints=self.with_constraints, copy=False)
-
-    def _reset_mask(self, tensordict: TensorDictBase) -> np.ndarray | None:
-        """Which worlds to reset: root ``_reset`` or any agent's group ``_reset``, ``[B]``."""
-        mask = None
-        for key in ("_reset", *((group, "_reset") for group in self.group_map)):
-            flags = tensordict.get(key, None)
-            if flags is not None:
-                flags = flags.reshape(self.num_envs, -1).any(-1)
-                mask = flags if mask is None else mask | flags
-        return None if mask is None else mask.numpy(force=True)
 
     def _build(
         self,
@@ -413,5 +404,20 @@ def _constraint_entries(constraints: Constraints) -> dict[str, tuple[np.ndarray,
     return entries
 
 
-def _done_spec(shape: tuple[int, ...], device: torch.device | str) -> Categorical:
+def done_spec(shape: tuple[int, ...], device: torch.device | str) -> Categorical:
+    """The spec of a done flag of ``shape`` (the last dim 1)."""
     return Categorical(n=2, shape=shape, dtype=torch.bool, device=device)
+
+
+def reset_mask(
+    tensordict: TensorDictBase, num_envs: int, groups: Iterable[str]
+) -> np.ndarray | None:
+    """Which of ``num_envs`` worlds to reset, ``[B]``: the root ``_reset`` or any of the
+    ``groups``' ``_reset`` (``None`` when the tensordict has none: every world)."""
+    mask = None
+    for key in ("_reset", *((group, "_reset") for group in groups)):
+        flags = tensordict.get(key, None)
+        if flags is not None:
+            flags = flags.reshape(num_envs, -1).any(-1)
+            mask = flags if mask is None else mask | flags
+    return None if mask is None else mask.numpy(force=True)

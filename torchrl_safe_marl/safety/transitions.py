@@ -65,7 +65,7 @@ class _Held(TensorDictModuleBase):
         self._action: torch.Tensor | None = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self._calls % self.hold == 0 or self._action is None:
+        if self._calls % self.hold == 0:  # restart() sets the calls to 0
             if self.behaviour is None:
                 self._action = self.spec.rand()
             else:
@@ -302,11 +302,9 @@ def _windows(rollout: TensorDictBase, hold: int) -> TensorDictBase:
     if done is None:
         return first.reshape(-1)
     done = done.reshape(*rollout.shape, -1).any(-1)  # [*B, T]
-    inside = (
-        torch.stack([done[..., starts + j] for j in range(hold - 1)], dim=-1).any(-1)
-        if hold > 1
-        else torch.zeros_like(done[..., starts])
-    )  # [*B, W]
+    windows = starts.numel()
+    # a done at any step of a window but its last: [*B, W, hold] → [*B, W]
+    inside = done[..., : windows * hold].unflatten(-1, (windows, hold))[..., :-1].any(-1)
     return first.reshape(-1)[~inside.reshape(-1)]
 
 

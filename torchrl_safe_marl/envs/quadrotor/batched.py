@@ -27,15 +27,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_safe_marl.envs.quadrotor.swarm import QuadXSwarmEnv
+from torchrl_safe_marl.envs.torchrl import DONE_KEYS, done_spec, reset_mask
 
 GROUP = "agents"
-DONE_KEYS = ("done", "terminated", "truncated")
 INFO_KEYS = ("collisions", "distance", "reached", "success")
-CONSTRAINT_KEYS = ("constraint", "constraint_jacobian", "constraint_partner")
 
 
 class QuadXSwarmBatchEnv(EnvBase):
@@ -147,12 +146,9 @@ class QuadXSwarmBatchEnv(EnvBase):
             device=device,
         )
 
-        def flag(*leading: int) -> Categorical:
-            return Categorical(2, shape=(*leading, 1), dtype=torch.bool, device=device)
-
-        done = {key: flag(batch) for key in DONE_KEYS}
+        done = {key: done_spec((batch, 1), device) for key in DONE_KEYS}
         done[GROUP] = Composite(
-            {key: flag(*shape) for key in DONE_KEYS}, shape=shape, device=device
+            {key: done_spec((*shape, 1), device) for key in DONE_KEYS}, shape=shape, device=device
         )
         self.done_spec = Composite(done, shape=self.batch_size, device=device)
 
@@ -166,14 +162,14 @@ class QuadXSwarmBatchEnv(EnvBase):
         self._seeds = self._world_seeds(seed)  # taken by each world's next reset
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = self._reset_mask(tensordict)
+        mask = None if tensordict is None else reset_mask(tensordict, self.num_envs, [GROUP])
         for index, world in enumerate(self.worlds):
             if mask is None or mask[index]:
                 world.reset(seed=self._seeds[index])
                 self._seeds[index] = None
-        zeros = np.zeros((self.num_envs, self.n_agents))
+        no_contacts = np.zeros((self.num_envs, self.n_agents), dtype=bool)
         not_done = np.zeros(self.num_envs, dtype=bool)
-        return self._build(None, zeros.astype(bool), not_done, not_done)
+        return self._build(None, no_contacts, not_done, not_done)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action")).numpy(force=True)  # [B, N, 2]
@@ -185,18 +181,6 @@ class QuadXSwarmBatchEnv(EnvBase):
         terminated = np.array([world.lost.all() for world in self.worlds])
         truncated = np.array([world.step_count >= self.max_steps for world in self.worlds])
         return self._build(np.stack(rewards), np.stack(contacts), terminated, truncated)
-
-    def _reset_mask(self, tensordict: TensorDictBase | None) -> np.ndarray | None:
-        """Which worlds to reset: root ``_reset`` or the group's, ``[B]``."""
-        if tensordict is None:
-            return None
-        mask = None
-        for key in ("_reset", (GROUP, "_reset")):
-            flags = tensordict.get(key, None)
-            if flags is not None:
-                flags = flags.reshape(self.num_envs, -1).any(-1).numpy(force=True)
-                mask = flags if mask is None else mask | flags
-        return mask
 
     def _build(
         self,
@@ -215,7 +199,7 @@ class QuadXSwarmBatchEnv(EnvBase):
 
         lost = stacked(lambda world: world.lost)  # [B, N]
         distance = stacked(lambda world: world.distance)
-        reached = distance < np.array([world.goal_radius for world in worlds])[:, None]
+        reached = distance < worlds[0].goal_radius  # the worlds share their settings
         info = {
             "collisions": contacts,
             "distance": distance,
