@@ -38,7 +38,7 @@ flights merged row by row over runs) and ``<out>/table_<part>.md``
     python -m benchmarks.quadrotor_safety [--part fit|fly|timing|all] [--agents 4,8,16]
         [--targets swap,random] [--seeds 3] [--episodes 10] [--duration 20]
         [--methods alone,first-order,learned] [--fit-agents 8] [--fit-episodes 12]
-        [--model PATH] [--seed-offset 0] [--layer-rho 100]
+        [--model PATH] [--seed-offset 0] [--layer-rho 100] [--layer-margin 0.1]
 """
 
 from __future__ import annotations
@@ -118,12 +118,17 @@ def swarm(n_agents: int, targets: str, duration: float, seed: int | None = None)
     )
 
 
+def layer_options(args: argparse.Namespace) -> dict:
+    """The layer of :data:`LAYER` with the slack penalty and margin of ``--layer-rho``
+    and ``--layer-margin``."""
+    return {**LAYER, "rho": args.layer_rho, "margin": args.layer_margin}
+
+
 def behind_layer(
-    env: EnvBase, model: TensorDictModuleBase, rho: float = LAYER["rho"]
+    env: EnvBase, model: TensorDictModuleBase, options: dict = LAYER
 ) -> TransformedEnv:
-    """``env`` behind the safety layer of :data:`LAYER` with ``model``, its slack
-    penalised by ``rho``."""
-    return TransformedEnv(env, SafetyTransform(SafetyLayer(model, **{**LAYER, "rho": rho})))
+    """``env`` behind the safety layer with ``model`` and ``options`` (:data:`LAYER`)."""
+    return TransformedEnv(env, SafetyTransform(SafetyLayer(model, **options)))
 
 
 # ---- fit --------------------------------------------------------------------------------
@@ -164,7 +169,7 @@ def fit_one(args: argparse.Namespace, out: Path, n_agents: int, name: str) -> di
             policy = FlyToTarget() if recipe["policy"] == "fly" else None
             episodes, seed = args.fit_episodes, args.seed
         else:
-            policy = TensorDictSequential(FlyToTarget(), SafetyLayer(model, **LAYER))
+            policy = TensorDictSequential(FlyToTarget(), SafetyLayer(model, **layer_options(args)))
             episodes, seed = recipe["round_episodes"], args.seed + 1000 * round_
         more = collect_transitions(
             env,
@@ -278,14 +283,14 @@ def fly(args: argparse.Namespace, out: Path) -> list[dict]:
                 start = time.perf_counter()
                 env = swarm(n_agents, targets, args.duration)
                 if method == "first-order":
-                    env = behind_layer(env, AnalyticConstraintModel(), args.layer_rho)
+                    env = behind_layer(env, AnalyticConstraintModel(), layer_options(args))
                 elif method == "learned":
                     path = Path(args.model) if args.model else model_path(out, n_agents)
                     if not path.exists():
                         raise SystemExit(
                             f"no learned model at {path}: run --part fit --fit-agents {n_agents}"
                         )
-                    env = behind_layer(env, LearnedConstraintModel.load(path), args.layer_rho)
+                    env = behind_layer(env, LearnedConstraintModel.load(path), layer_options(args))
                 episodes = []
                 for seed in range(args.seed_offset, args.seed_offset + args.seeds):
                     env.set_seed(seed)
@@ -295,6 +300,8 @@ def fly(args: argparse.Namespace, out: Path) -> list[dict]:
                 row = summarise(n_agents, targets, method, episodes)
                 row["seconds"] = time.perf_counter() - start
                 row["seeds"] = [args.seed_offset, args.seed_offset + args.seeds - 1]
+                if method != "alone":
+                    row["layer"] = layer_options(args)
                 rows.append(row)
                 print(markdown_table(FLY_HEADER, [fly_row(row)]).splitlines()[-1], flush=True)
     return rows
@@ -430,7 +437,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the fit")
     parser.add_argument("--model", default=None, help="a constraint_model.pt for 'learned'")
     parser.add_argument(
-        "--layer-rho", type=float, default=LAYER["rho"], help="the layer's slack penalty (fly)"
+        "--layer-rho", type=float, default=LAYER["rho"], help="the layer's slack penalty"
+    )
+    parser.add_argument(
+        "--layer-margin",
+        type=float,
+        default=LAYER["margin"],
+        help="the layer's margin: each threshold tightened to C_k − margin",
     )
     parser.add_argument("--timing-agents", type=int, default=8)
     parser.add_argument("--timing-seconds", type=float, default=2.0)
@@ -451,23 +464,31 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "quadrotor_safety.json"
+    new: dict = {}
+    if args.part in ("fit", "all"):
+        new["fit"] = fit(args, out)
+    if args.part in ("fly", "all"):
+        new["fly"] = fly(args, out)
+    if args.part in ("timing", "all"):
+        new["timing"] = timing(args)
+    # read only now, so that runs in parallel keep each other's results
     results = json.loads(path.read_text()) if path.exists() else {}
     results["settings"] = {"env": ENV, "layer": LAYER, "fit": FIT}
     results.setdefault("args", {})[args.part] = vars(args)  # the last run of each part
     tables = []
-    if args.part in ("fit", "all"):
+    if "fit" in new:
         fits = results.setdefault("fit", {})
-        for n_agents, recipes in fit(args, out).items():  # merged recipe by recipe
+        for n_agents, recipes in new["fit"].items():  # merged recipe by recipe
             fits[n_agents] = {**fits.get(n_agents, {}), **recipes}
         tables.append(
             "Held-out R² of the constraint change (range over the K constraints):\n\n"
             + markdown_table(FIT_HEADER, fit_rows(results["fit"]))
         )
-    if args.part in ("fly", "all"):
-        results["fly"] = merged(results.get("fly", []), fly(args, out))
+    if "fly" in new:
+        results["fly"] = merged(results.get("fly", []), new["fly"])
         tables.append(markdown_table(FLY_HEADER, [fly_row(row) for row in results["fly"]]))
-    if args.part in ("timing", "all"):
-        results["timing"] = timing(args)
+    if "timing" in new:
+        results["timing"] = new["timing"]
         pyflyt = results["timing"]["PyFlyt MAQuadXHoverEnv.step"]
         rows = [[name, 1e3 * s, s / pyflyt] for name, s in results["timing"].items()]
         tables.append(

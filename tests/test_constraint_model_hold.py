@@ -137,7 +137,8 @@ def test_quadrotor_benchmark_refits_behind_the_layer_and_tabulates_every_round(
     monkeypatch.setitem(bench.FIT_RECIPES, "tiny", {**recipe, "round_episodes": 1})
     monkeypatch.setattr(bench, "LAYER_RECIPE", "tiny")
     monkeypatch.setitem(bench.FIT, "epochs", 1)
-    args = argparse.Namespace(duration=2.0, seed=0, fit_episodes=1)
+    layer = {"layer_rho": bench.LAYER["rho"], "layer_margin": bench.LAYER["margin"]}
+    args = argparse.Namespace(duration=2.0, seed=0, fit_episodes=1, **layer)
     result = bench.fit_one(args, tmp_path, 2, "tiny")
     first, second = result["rounds"]
     assert second["num_train"] > first["num_train"]  # the round added transitions

@@ -280,3 +280,27 @@ def test_benchmark_flies_an_episode_and_merges_its_rows_by_setting() -> None:
         (8, "alone", 9),
         (8, "learned", 0),
     ]
+
+
+def test_benchmark_run_keeps_the_rows_another_run_wrote_meanwhile(tmp_path, monkeypatch) -> None:
+    import json
+
+    from benchmarks import quadrotor_safety
+
+    path = tmp_path / "quadrotor_safety.json"
+    episode = {"lost": 0, "reached": 1.0, "time_to_target": 5.0}
+    other = quadrotor_safety.summarise(16, "swap", "alone", [episode])
+    layers = []
+
+    def fly(args, out):  # another run finishes while this one flies
+        path.write_text(json.dumps({"fly": [other]}))
+        layers.append(quadrotor_safety.layer_options(args))
+        return [quadrotor_safety.summarise(4, "swap", "first-order", [episode])]
+
+    monkeypatch.setattr(quadrotor_safety, "fly", fly)
+    argv = ["quadrotor_safety", "--part", "fly", "--out", str(tmp_path), "--layer-margin", "0.25"]
+    monkeypatch.setattr(sys, "argv", argv)
+    quadrotor_safety.main()
+    rows = json.loads(path.read_text())["fly"]
+    assert [(row["n_agents"], row["method"]) for row in rows] == [(4, "first-order"), (16, "alone")]
+    assert layers == [{**quadrotor_safety.LAYER, "margin": 0.25}]
