@@ -38,7 +38,7 @@ flights merged row by row over runs) and ``<out>/table_<part>.md``
     python -m benchmarks.quadrotor_safety [--part fit|fly|timing|all] [--agents 4,8,16]
         [--targets swap,random] [--seeds 3] [--episodes 10] [--duration 20]
         [--methods alone,first-order,learned] [--fit-agents 8] [--fit-episodes 12]
-        [--model PATH] [--seed-offset 0] [--layer-rho 100] [--layer-margin 0.1]
+        [--model PATH] [--seed-offset 0] [--layer-rho 100] [--layer-margin 0.2]
 """
 
 from __future__ import annotations
@@ -73,8 +73,10 @@ DEFAULT_OUT = Path("benchmarks/results/quadrotor_safety")
 # stopping distance over its speed; horizon: long enough for that stop)
 ENV = {"clearance": 0.3, "horizon": 2.0, "lag": 0.65, "radius": 2.0, "agent_hz": 10}
 # joint: the two drones of a pair share its correction (per-agent "qp" projections each
-# spend the pair's whole margin, and together overshoot it)
-LAYER = {"solver": "joint", "soft": True, "rho": 100.0, "margin": 0.1}
+# spend the pair's whole margin, and together overshoot it); margin: the buffer against
+# the constraint model's error (0.2: the learned model's held-out error of the change is
+# 0.15-0.17; 0.1 left it losing drones, docs/results.md)
+LAYER = {"solver": "joint", "soft": True, "rho": 100.0, "margin": 0.2}
 # hold: each command held for that many agent steps, the change fitted over them
 # (c(s_{t+H}) ≈ c(s_t) + g(o_t)ᵀa_t; 1: Dalal's one-step transitions)
 # rounds: refits on more episodes flown behind the layer with the model of the round
