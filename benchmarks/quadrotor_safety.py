@@ -75,7 +75,7 @@ ENV = {"clearance": 0.3, "horizon": 2.0, "lag": 0.65, "radius": 2.0, "agent_hz":
 # joint: the two drones of a pair share its correction (per-agent "qp" projections each
 # spend the pair's whole margin, and together overshoot it); margin: the buffer against
 # the constraint model's error (0.2: the learned model's held-out error of the change is
-# 0.15-0.17; 0.1 left it losing drones, docs/results.md)
+# 0.15-0.19; 0.1 left it losing drones, docs/results.md)
 LAYER = {"solver": "joint", "soft": True, "rho": 100.0, "margin": 0.2}
 # hold: each command held for that many agent steps, the change fitted over them
 # (c(s_{t+H}) ≈ c(s_t) + g(o_t)ᵀa_t; 1: Dalal's one-step transitions)
